@@ -1,0 +1,11 @@
+.PHONY: check test bench
+
+check:
+	ruff check herd_core app tests bench run_viewer.py
+	pyright
+
+test:
+	python -m pytest -q
+
+bench:
+	python bench/bench_alpha_switch.py

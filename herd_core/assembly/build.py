@@ -1,0 +1,306 @@
+"""Build the combined robot of one (task, robot): compiled once, evolved in place afterwards.
+
+The assembly is a *superset* model whose topology never changes along the evolution:
+
+* the task scene exactly as gymnasium-robotics builds it (its XML, gym's actuator gain edits);
+* robosuite's arm (with robosuite's joint defaults), its base placed so that, in the home
+  posture, the flange carries the ADROIT forearm exactly at the gym forearm pose
+  (:mod:`herd_core.assembly.placement`);
+* the ADROIT forearm subtree (hand, 6-or-fewer arm joints, wrist, actuators, tendons, sensors)
+  attached to the flange through a fixed mount frame;
+* robosuite's gripper split into parts that ride on the hand: the gripper base under the palm,
+  each gripper finger under the knuckle of the hand finger it replaces. The parts' fixed offsets
+  are chosen so that, once the hand has fully evolved (every ADROIT joint frozen at its target
+  point, forearm and palm offsets closed), the gripper sits on the flange exactly as robosuite
+  mounts it;
+* the robot's torque motors become joint position servos (kp/kv below, force-limited to
+  robosuite's torque limits) with gravity compensation on the arm links, driven by the
+  end-effector controller of :mod:`herd_core.control`;
+* every hand–robot (and hand–gripper) body pair excluded from collision.
+
+What α changes is data on the compiled model (:mod:`herd_core.assembly.parameters`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cache
+
+import mujoco
+import numpy as np
+
+from herd_core.assembly import placement, targets
+from herd_core.assets import adroit_asset_dir
+from herd_core.tasks import Task, make_task
+
+ROBOTS = ("sawyer", "jaco")
+
+# Hand finger → the robosuite gripper finger that replaces it (the rest shrink away).
+FINGER_MAP = {
+    "sawyer": {"th": "l_finger", "ff": "r_finger"},
+    "jaco": {"th": "thumb_proximal", "ff": "index_proximal", "rf": "pinky_proximal"},
+}
+KNUCKLE = {"th": "thbase", "ff": "ffknuckle", "mf": "mfknuckle", "rf": "rfknuckle",
+           "lf": "lfmetacarpal"}
+# Robot arm position servos. kp is per joint (shoulder → wrist); kv is explicit actuator
+# damping, kept small against the armature so that the Euler integrator ADROIT uses stays stable.
+SERVO_GAINS = {
+    "sawyer": dict(kp=(1500, 1500, 800, 800, 200, 200, 100), kv=(60, 60, 30, 30, 8, 8, 4)),
+    "jaco": dict(kp=(600, 600, 400, 400, 150, 100, 100), kv=(30, 30, 20, 20, 6, 4, 4)),
+}
+
+
+def check_robot(robot: str) -> str:
+    if robot not in ROBOTS:
+        raise ValueError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOTS)}")
+    return robot
+
+
+@dataclass(frozen=True)
+class Servo:
+    """A synchronised gripper joint (finger synchronisation)."""
+
+    finger: str           # hand finger it belongs to (th, ff, rf)
+    joint: str
+    actuator: str | None
+    range: tuple[float, float]
+    ctrlrange: tuple[float, float]
+    frozen: float         # its value while frozen (qpos0)
+    close_sign: float     # +1: a larger ctrl closes
+
+
+@dataclass(frozen=True)
+class GripperLayout:
+    finger_map: dict[str, str]
+    part_bodies: dict[str, tuple[str, ...]]     # "base" and each kept hand finger → bodies
+    servos: tuple[Servo, ...]
+    knuckle_targets: dict[str, np.ndarray]      # kept finger → knuckle position in the palm frame
+    palm_centre: np.ndarray                     # where redundant knuckles retract to
+    grasp_site_in_palm: np.ndarray
+
+
+@dataclass(frozen=True)
+class ArmLayout:
+    joints: tuple[str, ...]
+    actuators: tuple[str, ...]
+    ranges: tuple[tuple[float, float], ...]
+    ee_body: str
+    bodies: tuple[str, ...]
+
+
+@dataclass
+class Assembly:
+    task: Task
+    robot: str
+    spec: mujoco.MjSpec
+    arm: ArmLayout
+    gripper: GripperLayout
+    home_q: tuple[float, ...]
+    mount_home: tuple[np.ndarray, np.ndarray]       # gym forearm world pose (H)
+    mount_on_flange: tuple[np.ndarray, np.ndarray]  # forearm pose in the flange frame (M)
+    hand_bodies: tuple[str, ...] = field(default=())
+
+
+def _quat_from_mat(r: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(r, float).reshape(-1))
+    return q
+
+
+def _mat(q) -> np.ndarray:
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(q, float))
+    return r.reshape(3, 3)
+
+
+def _inv(p, r):
+    return -r.T @ p, r.T
+
+
+def _mul(a, b):
+    return a[0] + a[1] @ b[0], a[1] @ b[1]
+
+
+def _gym_gain_edits(spec: mujoco.MjSpec, task: Task) -> None:
+    """gymnasium-robotics edits actuator gains after loading; do the same, by name."""
+    for name in task.actuators:
+        act = spec.actuator(name)
+        if name in ("A_WRJ1", "A_WRJ0"):
+            act.gainprm[0], act.biasprm[1] = 10.0, -10.0
+        elif name not in tuple(f"A_{j}" for j in task.arm_joints):
+            act.gainprm[0], act.biasprm[1] = 1.0, -1.0
+
+
+def _subtree(body: mujoco.MjsBody) -> list[str]:
+    out = [body.name]
+    for child in body.bodies:
+        out += _subtree(child)
+    return out
+
+
+def _body_world_pose(model: mujoco.MjModel, data: mujoco.MjData, name: str):
+    i = model.body(name).id
+    return data.xpos[i].copy(), data.xmat[i].reshape(3, 3).copy()
+
+
+@cache
+def _pristine(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
+    return _build(task_name, robot)
+
+
+def build_assembly(task_name: str, robot: str) -> Assembly:
+    """A fresh spec of the combined robot of (task, robot), all α-bound values at α = 0."""
+    check_robot(robot)
+    task = make_task(task_name)
+    spec, meta = _pristine(task_name, robot)
+    return Assembly(task=task, robot=robot, spec=spec.copy(), **meta)
+
+
+def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
+    task = make_task(task_name)
+    xml = adroit_asset_dir() / task.xml
+    scene = mujoco.MjSpec.from_file(str(xml))
+    hand = mujoco.MjSpec.from_file(str(xml))
+    _gym_gain_edits(hand, task)
+
+    # H: the forearm's world pose in the original scene, all joints at zero.
+    ref = scene.compile()
+    ref_data = mujoco.MjData(ref)
+    mujoco.mj_kinematics(ref, ref_data)
+    h_pose = _body_world_pose(ref, ref_data, "forearm")
+    scene.delete(scene.body("forearm"))
+
+    # -- the robot arm ------------------------------------------------------------------------
+    arm_spec, arm_info = targets.arm_spec(robot)
+    base_pos, base_yaw = placement.BASE_POSE[(task_name, robot)]
+    frame = scene.worldbody.add_frame(pos=base_pos, quat=_yaw_quat(base_yaw))
+    frame.attach_body(arm_spec.body(arm_info.root_body), "", "")
+    gains = SERVO_GAINS[robot]
+    for name, kp, kv, (lo, hi) in zip(arm_info.actuator_names, gains["kp"], gains["kv"],
+                                      arm_info.torque_limits, strict=True):
+        act = scene.actuator(name)
+        act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+        act.gainprm[:3] = [kp, 0, 0]
+        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        act.biasprm[:3] = [0, -kp, -kv]
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [lo, hi]
+    for body in arm_info.link_bodies:
+        scene.body(body).gravcomp = 1.0
+
+    # -- the hand on the flange -----------------------------------------------------------------
+    mount_pos, mount_quat = placement.MOUNT_FRAME[robot]
+    fa = hand.body("forearm")
+    fa.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+    fa.pos = [0, 0, 0]
+    fa.quat = [1, 0, 0, 0]
+    mount = scene.body(arm_info.ee_body).add_frame(pos=mount_pos, quat=mount_quat)
+    _drop_shared_assets(scene, hand)
+    mount.attach_body(fa, "", "")
+    hand_bodies = tuple(_subtree(scene.body("forearm")))
+
+    # -- the gripper, split over palm and knuckles ---------------------------------------------
+    g_spec, g_info = targets.gripper_spec(robot)
+    m_pose = (np.asarray(mount_pos, float), _mat(mount_quat))
+    g_pose = (np.asarray(g_info.mount_pos, float), _mat(g_info.mount_quat))
+    gripper_in_palm = _mul(_inv(*m_pose), g_pose)   # F_g = M⁻¹·G: palm = flange·M at α = 1
+
+    # Part poses relative to the gripper root, from a compile of the gripper alone.
+    gm = g_spec.copy().compile()
+    gd = mujoco.MjData(gm)
+    mujoco.mj_kinematics(gm, gd)
+    root_pose = _body_world_pose(gm, gd, g_info.root_body)
+    finger_map = {f: _gripper_body(g_info, b) for f, b in FINGER_MAP[robot].items()}
+
+    base_only = g_spec.copy()
+    for fb in finger_map.values():
+        base_only.delete(base_only.body(fb))
+    palm_frame = scene.body("palm").add_frame(pos=gripper_in_palm[0],
+                                              quat=_quat_from_mat(gripper_in_palm[1]))
+    palm_frame.attach_body(base_only.body(g_info.root_body), "", "")
+    part_bodies: dict[str, tuple[str, ...]] = {"base": tuple(_subtree(scene.body(g_info.root_body)))}
+    knuckle_targets: dict[str, np.ndarray] = {}
+    for f, fb in finger_map.items():
+        finger_pose = _mul(_inv(*root_pose), _body_world_pose(gm, gd, fb))   # P_f
+        q_f = _mul(gripper_in_palm, finger_pose)                              # in the palm frame
+        knuckle = scene.body(KNUCKLE[f])
+        # The knuckle keeps its orientation and moves to the finger's mount (knuckle_position):
+        # the finger rides on it with the fixed offset that is exact once it arrives.
+        rel = _mul(_inv(q_f[0], _mat(knuckle.quat)), q_f)
+        knuckle_targets[f] = q_f[0]
+        # A copy holding only this finger: attach_body brings the source's sensors, actuators
+        # and assets along, and those of the base and the other fingers are attached elsewhere.
+        finger_src = g_spec.copy()
+        for other in finger_map.values():
+            if other != fb:
+                finger_src.delete(finger_src.body(other))
+        for sensor in list(finger_src.sensors):
+            finger_src.delete(sensor)
+        _drop_shared_assets(scene, finger_src)
+        knuckle.add_frame(pos=rel[0], quat=_quat_from_mat(rel[1])).attach_body(
+            finger_src.body(fb), "", "")
+        part_bodies[f] = tuple(_subtree(scene.body(fb)))
+
+    eef = (np.asarray(g_info.eef_pos, float), _mat(g_info.eef_quat))
+    grasp_site_in_palm = _mul(gripper_in_palm, eef)[0]
+
+    owner = {b: f for f, bodies in part_bodies.items() if f != "base" for b in bodies}
+    close = {a.joint: (a.name, a.ctrlrange, a.close_sign) for a in g_info.actuators}
+    servos = []
+    for joint in g_info.actuated_joints + g_info.passive_joints:
+        jid = gm.joint(joint).id
+        body = gm.body(int(gm.jnt_bodyid[jid])).name
+        if body not in owner:
+            raise AssertionError(f"gripper joint {joint} is not on a finger part")
+        rng = tuple(map(float, gm.jnt_range[jid]))
+        act, ctrlrange, sign = close.get(joint, (None, rng, 0.0))
+        servos.append(Servo(finger=owner[body], joint=joint, actuator=act, range=rng,
+                            ctrlrange=tuple(map(float, ctrlrange)),
+                            frozen=float(gm.qpos0[gm.jnt_qposadr[jid]]), close_sign=float(sign)))
+
+    # -- collisions ------------------------------------------------------------------------------
+    robot_bodies = tuple(arm_info.link_bodies) + tuple(b for p in part_bodies.values() for b in p)
+    for hb in hand_bodies:
+        for rb in robot_bodies:
+            scene.add_exclude(bodyname1=hb, bodyname2=rb)
+
+    meta = dict(
+        arm=ArmLayout(joints=tuple(arm_info.joint_names), actuators=tuple(arm_info.actuator_names),
+                      ranges=tuple(arm_info.joint_ranges), ee_body=arm_info.ee_body,
+                      bodies=tuple(arm_info.link_bodies)),
+        gripper=GripperLayout(finger_map=finger_map, part_bodies=part_bodies,
+                              servos=tuple(servos), knuckle_targets=knuckle_targets,
+                              palm_centre=np.asarray(gripper_in_palm[0], float),
+                              grasp_site_in_palm=np.asarray(grasp_site_in_palm, float)),
+        home_q=tuple(map(float, placement.HOME_QPOS[(task_name, robot)])),
+        mount_home=h_pose,
+        mount_on_flange=m_pose,
+        hand_bodies=hand_bodies,
+    )
+    return scene, meta
+
+
+def _drop_shared_assets(scene: mujoco.MjSpec, source: mujoco.MjSpec) -> None:
+    """Delete from ``scene`` the assets that attaching a body of ``source`` brings along again.
+
+    The hand comes from a second copy of the scene file, and ``attach_body`` copies that copy's
+    meshes, materials and textures; the scene's own copies would then clash by name.
+    """
+    names = {e.name for e in list(source.meshes) + list(source.materials) + list(source.textures)}
+    for element in list(scene.meshes) + list(scene.materials) + list(scene.textures):
+        if element.name in names:
+            scene.delete(element)
+
+
+def _gripper_body(info, short: str) -> str:
+    for b in info.bodies:
+        if b.endswith(short) and (b == short or b.endswith("_" + short)):
+            return b
+    raise KeyError(f"{info.robosuite_class} has no body {short!r}")
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+

@@ -1,0 +1,117 @@
+"""Compiled evolvable models: one compile per (task, robot), α applied in place afterwards.
+
+:func:`compile_model` is the from-scratch reference (α written into the MjSpec, then compiled);
+:class:`EvolvableModel` is what simulation uses (α written into the compiled model). Both end
+with :func:`settle`, so they agree to the bit (``tests/test_evolution.py``).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from herd_core.assembly.build import build_assembly, check_robot
+from herd_core.assembly.parameters import build_space
+from herd_core.evolution import EvolutionSpace, InPlaceEvolver
+from herd_core.tasks import make_task
+
+
+def settle(model: mujoco.MjModel, data: mujoco.MjData | None = None) -> None:
+    """Recompute what depends on the evolved fields: mj_setConst, then two statistics.
+
+    (The robot's home posture is *not* qpos0: MuJoCo measures hinge angles from qpos0, so it
+    is written into the state at every reset instead; see :meth:`EvolvableModel.reset_data`.)
+    """
+    mujoco.mj_setConst(model, data if data is not None else mujoco.MjData(model))
+    # The compiler derives these two statistics as well and mj_setConst does not.
+    model.stat.meaninertia = float(np.mean(model.dof_M0)) if model.nv else 1.0
+    model.stat.meanmass = float(np.mean(model.body_mass[1:])) if model.nbody > 1 else 1.0
+
+
+@cache
+def _space(task: str, robot: str) -> EvolutionSpace:
+    return build_space(build_assembly(task, robot))
+
+
+def evolution_space(robot: str, task: str = "door") -> EvolutionSpace:
+    """The evolution space of ``robot`` (D = 40 for sawyer, 42 for jaco).
+
+    Names, groups and headline θ are the same for every task; the bound fields differ in the
+    task's ADROIT arm joints and the robot's home posture.
+    """
+    check_robot(robot)
+    make_task(task)
+    return _space(task, robot)
+
+
+@cache
+def _pristine_model(task: str, robot: str) -> mujoco.MjModel:
+    asm = build_assembly(task, robot)
+    model = asm.spec.compile()
+    settle(model)
+    return model
+
+
+def compile_model(task: str, robot: str, alpha=None) -> mujoco.MjModel:
+    """Compile the robot F(α) of (task, robot) from scratch, α baked into the spec."""
+    asm = build_assembly(task, robot)
+    space = _space(task, robot)
+    space.apply_to_spec(asm.spec, space.validate(alpha))
+    model = asm.spec.compile()
+    settle(model)
+    return model
+
+
+def export_mjcf(task: str, robot: str, alpha, path: str | Path) -> Path:
+    """Write F(α) as a standalone MJCF file (meshes referenced by absolute path)."""
+    asm = build_assembly(task, robot)
+    space = _space(task, robot)
+    space.apply_to_spec(asm.spec, space.validate(alpha))
+    asm.spec.compile()  # resolves defaults and validates before writing
+    xml = asm.spec.to_xml()
+    path = Path(path)
+    path.write_text(xml)
+    return path
+
+
+@dataclass
+class EvolvableModel:
+    """A private compiled model of (task, robot) that changes robot in ≈0.2 ms."""
+
+    task: str
+    robot: str
+
+    def __post_init__(self) -> None:
+        self.assembly = build_assembly(self.task, self.robot)
+        self.space = _space(self.task, self.robot)
+        self.model = copy.copy(_pristine_model(self.task, self.robot))
+        self._evolver = InPlaceEvolver(self.space, self.model)
+        self._data = mujoco.MjData(self.model)
+        self.alpha = np.zeros(self.space.dim)
+        self.set_alpha(self.alpha)
+
+    def set_alpha(self, alpha) -> np.ndarray:
+        alpha = self.space.validate(alpha)
+        self._evolver.apply(alpha, validated=True)
+        settle(self.model, self._data)
+        self.alpha = alpha.copy()
+        return self.alpha
+
+    def reset_data(self, data: mujoco.MjData) -> None:
+        """mj_resetData plus the robot's home posture (where the confinement holds it at α = 0)."""
+        mujoco.mj_resetData(self.model, data)
+        data.qpos[self._home_adr] = self._home_q
+
+    @property
+    def _home_adr(self) -> np.ndarray:
+        m = self.model
+        return np.array([m.jnt_qposadr[m.joint(j).id] for j in self.assembly.arm.joints])
+
+    @property
+    def _home_q(self) -> np.ndarray:
+        return np.asarray(self.assembly.home_q)

@@ -1,0 +1,333 @@
+"""The paper's evolution parameters (appendix A, tables 3 and 4), bound to one assembly.
+
+Reading guide — what each parameter does between α_i = 0 (ADROIT) and α_i = 1 (target):
+
+* ``{f}_{proximal,middle,distal}_length``: the finger segment's length scale goes 1 → ε: the
+  child body offset, the collision capsule's half-length and offset, the segment's sites and
+  centre of mass all scale. Every finger collapses: the redundant ones vanish, the thumb and
+  first finger (and Jaco's ring finger) fold into the gripper fingers that grow in their place.
+* ``{f}_shape``: the finger's thickness and mass go 1 → ε (capsule radii, body masses and
+  inertias). For a finger that becomes a gripper finger, the same parameter grows that gripper
+  finger's collision geometry and mass from ε to robosuite's. For a redundant finger it also
+  closes its joint ranges (nothing of it keeps a range).
+* ``{f}_joint_{k}_range``: the ADROIT joint's range (and its position servo's ctrlrange) shrinks
+  to the point c = clip(0, lo, hi): the finger straightens and freezes.
+* ``th_slide_joint`` / ``ff_slide_joint`` (Sawyer): finger synchronisation — the Rethink
+  finger's prismatic servo joint opens from the point (its qpos0) to robosuite's range. On
+  Jaco the synchronised revolute servo of a finger opens with that finger's flexion range
+  parameter (``th_joint_3_range``, ``ff_joint_2_range``, ``rf_joint_2_range``): as the ADROIT
+  flexion joint freezes, the gripper's flexion joint takes over.
+* ``{f}_knuckle_position``: the finger's root body moves from ADROIT's knuckle to the gripper
+  finger's mount (kept fingers) or into the palm centre (redundant fingers).
+* ``palm_shape``: the palm's boxes and mass shrink, the palm offset closes, the gripper base
+  (collision geometry and mass) grows, and the grasp site ``S_grasp`` (the "palm" of the task
+  observation) moves to the gripper's grip site.
+* ``wrist_joints``: WRJ1/WRJ0 ranges shrink to 0; the wrist capsule and mass shrink.
+* ``arm_length``: the forearm capsule and mass shrink and the wrist offset closes, so the palm
+  ends at the robot flange.
+* ``elbow_joint_range``: the ADROIT arm joints (ARTx/y/z, ARRx/y/z, as the task has them) freeze
+  and the *virtual confinement* opens: the robot arm joints' ranges (and their servos'
+  ctrlranges) grow from the home posture to robosuite's ranges, so the end effector is frozen at
+  α = 0 and free at α = 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import mujoco
+import numpy as np
+
+from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding, SwitchBinding
+
+MESH_COLLISION_THRESHOLD = 0.5  # a part's mesh hulls collide once it has grown half-way
+
+EPS = 1e-3           # what "zero" means for a scale: 45 mm → 0.045 mm, well under 1 mm
+MASS_EPS = 1e-4      # "negligible mass" ratio; zero mass would make locked dofs singular
+
+FINGERS = ("th", "ff", "mf", "rf", "lf")
+FINGER_GROUP = {"th": "thumb", "ff": "first finger", "mf": "middle finger",
+                "rf": "ring finger", "lf": "little finger"}
+SEGMENTS = ("proximal", "middle", "distal")
+# The body of each segment; the thumb's proximal segment ends at the hub.
+SEGMENT_BODY = {(f, s): f"{f}{s}" for f in FINGERS for s in SEGMENTS}
+KNUCKLE_BODY = {"th": "thbase", "ff": "ffknuckle", "mf": "mfknuckle", "rf": "rfknuckle",
+                "lf": "lfmetacarpal"}
+FINGER_BODIES = {
+    "th": ("thbase", "thproximal", "thhub", "thmiddle", "thdistal"),
+    "ff": ("ffknuckle", "ffproximal", "ffmiddle", "ffdistal"),
+    "mf": ("mfknuckle", "mfproximal", "mfmiddle", "mfdistal"),
+    "rf": ("rfknuckle", "rfproximal", "rfmiddle", "rfdistal"),
+    "lf": ("lfmetacarpal", "lfknuckle", "lfproximal", "lfmiddle", "lfdistal"),
+}
+JOINT_RANGE_PARAMS = {
+    "th": ("THJ4", "THJ3", "THJ2", "THJ1", "THJ0"),
+    "ff": ("FFJ3", "FFJ2", "FFJ1", "FFJ0"),
+    "rf": ("RFJ3", "RFJ2", "RFJ1", "RFJ0"),
+}
+# Which flexion-range parameter opens a Jaco finger's synchronised servo.
+JACO_SERVO_PARAM = {"th": "th_joint_3_range", "ff": "ff_joint_2_range", "rf": "rf_joint_2_range"}
+
+
+def parameter_names(robot: str) -> tuple[str, ...]:
+    """The names of tables 3 (Sawyer, D = 40) and 4 (Jaco, D = 42), in the paper's order."""
+    names = [f"{f}_{s}_length" for f in FINGERS for s in SEGMENTS]
+    names += [f"th_joint_{k}_range" for k in (4, 3, 2, 1, 0)]
+    names += [f"ff_joint_{k}_range" for k in (3, 2, 1, 0)]
+    if robot == "jaco":
+        names += [f"rf_joint_{k}_range" for k in (3, 2, 1, 0)]
+    elif robot == "sawyer":
+        names += ["th_slide_joint", "ff_slide_joint"]
+    else:
+        raise ValueError(f"unknown robot {robot!r}; valid robots: sawyer, jaco")
+    names += [f"{f}_shape" for f in FINGERS]
+    names += [f"{f}_knuckle_position" for f in FINGERS]
+    names += ["palm_shape", "wrist_joints", "arm_length", "elbow_joint_range"]
+    return tuple(names)
+
+
+class _Reader:
+    """Source values straight from the assembly spec (the ADROIT hand as gym builds it)."""
+
+    def __init__(self, spec: mujoco.MjSpec):
+        self.spec = spec
+
+    def get(self, kind: str, name: str, attr: str) -> np.ndarray:
+        element = getattr(self.spec, kind)(name)
+        if element is None:
+            raise KeyError(f"assembly has no {kind} {name!r}")
+        return np.array(getattr(element, attr), dtype=np.float64).reshape(-1)
+
+    def body_children(self, name: str) -> list[str]:
+        return [b.name for b in self.spec.body(name).bodies]
+
+    def body_geoms(self, name: str) -> list[str]:
+        return [g.name for g in self.spec.body(name).geoms if g.name]
+
+    def body_sites(self, name: str) -> list[str]:
+        return [s.name for s in self.spec.body(name).sites if s.name]
+
+
+def _scale(kind: str, name: str, attr: str, src: np.ndarray, factor: float,
+           index: Iterable[int] | None = None) -> FieldBinding:
+    idx = tuple(range(src.size)) if index is None else tuple(index)
+    s = src[list(idx)]
+    return FieldBinding(kind, name, attr, idx, tuple(s), tuple(s * factor))
+
+
+def _to(kind: str, name: str, attr: str, src: np.ndarray, target: np.ndarray,
+        index: Iterable[int] | None = None) -> FieldBinding:
+    idx = tuple(range(src.size)) if index is None else tuple(index)
+    return FieldBinding(kind, name, attr, idx, tuple(src[list(idx)]), tuple(np.asarray(target, float)))
+
+
+def _freeze_range(kind: str, name: str, attr: str, src: np.ndarray, point: float) -> FieldBinding:
+    return FieldBinding(kind, name, attr, (0, 1), tuple(src), (point, point))
+
+
+def _is_visual(reader: _Reader, geom: str) -> bool:
+    g = reader.spec.geom(geom)
+    return g.contype == 0 and g.conaffinity == 0
+
+
+def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembly
+    """Bind the paper's parameters to the elements of one assembly."""
+    r = _Reader(asm.spec)
+    kept = asm.gripper.finger_map            # hand finger → gripper finger subtree root
+    params: dict[str, EvolutionParameter] = {}
+
+    def add(name, group, description, quantity, ts, tt, bindings, switches=()):
+        params[name] = EvolutionParameter(name, group, description, quantity, float(ts), float(tt),
+                                          tuple(bindings), tuple(switches))
+
+    # -- segment lengths ------------------------------------------------------------------
+    for f in FINGERS:
+        for s in SEGMENTS:
+            body = SEGMENT_BODY[(f, s)]
+            b = []
+            length_child = None
+            for child in r.body_children(body):
+                pos = r.get("body", child, "pos")
+                b.append(_scale("body", child, "pos", pos, EPS))
+                length_child = length_child or float(np.linalg.norm(pos))
+            # the thumb's proximal segment ends in the hub, whose child carries no offset
+            for geom in r.body_geoms(body):
+                size = r.get("geom", geom, "size")
+                gtype = asm.spec.geom(geom).type
+                b.append(_scale("geom", geom, "pos", r.get("geom", geom, "pos"), EPS))
+                if gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                    b.append(_scale("geom", geom, "size", size, EPS, index=(1,)))
+            for site in r.body_sites(body):
+                b.append(_scale("site", site, "pos", r.get("site", site, "pos"), EPS))
+            b.append(_scale("body", body, "ipos", r.get("body", body, "ipos"), EPS))
+            if length_child is None:  # distal: the capsule's full length
+                cap = [g for g in r.body_geoms(body) if asm.spec.geom(g).type == mujoco.mjtGeom.mjGEOM_CAPSULE]
+                length_child = 2 * float(r.get("geom", cap[0], "size")[1]) if cap else 0.0
+            add(f"{f}_{s}_length", FINGER_GROUP[f], f"{f} {s} segment shrinks to zero length",
+                "segment length (m)", length_child, EPS * length_child, b)
+
+    # -- joint ranges -----------------------------------------------------------------------
+    def joint_freeze(joint: str) -> list[FieldBinding]:
+        rng = r.get("joint", joint, "range")
+        c = float(np.clip(0.0, rng[0], rng[1]))
+        out = [_freeze_range("joint", joint, "range", rng, c)]
+        act = f"A_{joint}"
+        if asm.spec.actuator(act) is not None:
+            out.append(_freeze_range("actuator", act, "ctrlrange", r.get("actuator", act, "ctrlrange"), c))
+        return out
+
+    servo_bindings: dict[str, list[FieldBinding]] = {}
+    for servo in asm.gripper.servos:
+        bl = [FieldBinding("joint", servo.joint, "range", (0, 1), (servo.frozen, servo.frozen),
+                           tuple(servo.range))]
+        if servo.actuator:
+            bl.append(FieldBinding("actuator", servo.actuator, "ctrlrange", (0, 1),
+                                   (servo.frozen, servo.frozen), tuple(servo.ctrlrange)))
+        servo_bindings.setdefault(servo.finger, []).extend(bl)
+
+    for f, joints in JOINT_RANGE_PARAMS.items():
+        if f == "rf" and asm.robot != "jaco":
+            continue
+        for k, joint in zip(range(len(joints) - 1, -1, -1), joints, strict=True):
+            name = f"{f}_joint_{k}_range"
+            b = joint_freeze(joint)
+            rng = r.get("joint", joint, "range")
+            desc = f"{joint} range shrinks to a point"
+            if asm.robot == "jaco" and JACO_SERVO_PARAM.get(f) == name:
+                b += servo_bindings.get(f, [])
+                desc += f"; the Jaco {kept[f]} servo opens to its range"
+            add(name, FINGER_GROUP[f], desc, f"{joint} range width (rad)", rng[1] - rng[0], 0.0, b)
+
+    if asm.robot == "sawyer":
+        for f in ("th", "ff"):
+            servo = [s for s in asm.gripper.servos if s.finger == f][0]
+            add(f"{f}_slide_joint", FINGER_GROUP[f],
+                f"Rethink {servo.joint} (synchronised prismatic servo) opens from frozen to its range",
+                "slide range width (m)", 0.0, servo.range[1] - servo.range[0], servo_bindings[f])
+
+    # -- shapes -----------------------------------------------------------------------------
+    for f in FINGERS:
+        b, sw = [], []
+        for body in FINGER_BODIES[f]:
+            b.append(_scale("body", body, "mass", r.get("body", body, "mass"), MASS_EPS))
+            b.append(_scale("body", body, "inertia", r.get("body", body, "inertia"), MASS_EPS))
+            for geom in r.body_geoms(body):
+                if _is_visual(r, geom):
+                    continue
+                size = r.get("geom", geom, "size")
+                gtype = asm.spec.geom(geom).type
+                if gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                    b.append(_scale("geom", geom, "size", size, EPS, index=(0,)))
+                elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
+                    b.append(_scale("geom", geom, "size", size, EPS))
+        desc = f"{f} thickness and mass shrink to zero"
+        if f in kept:
+            desc += f"; the gripper finger {kept[f]} grows in (collision geometry and mass)"
+            grown, sw = _grow_gripper_part(r, asm.gripper.part_bodies[f])
+            b += grown
+        else:
+            for joint in _finger_joints(f):
+                b += joint_freeze(joint)
+            desc += "; its joints freeze"
+        radius = r.get("geom", f"C_{f}proximal", "size")[0]
+        add(f"{f}_shape", FINGER_GROUP[f], desc, "proximal capsule radius (m)", radius, EPS * radius,
+            b, sw)
+
+    # -- knuckle positions ------------------------------------------------------------------
+    for f in FINGERS:
+        body = KNUCKLE_BODY[f]
+        pos = r.get("body", body, "pos")
+        target = asm.gripper.knuckle_targets.get(f, asm.gripper.palm_centre)
+        add(f"{f}_knuckle_position", FINGER_GROUP[f],
+            f"{body} moves to {'the gripper finger mount' if f in kept else 'the palm centre'}",
+            "knuckle displacement (m)", 0.0, float(np.linalg.norm(np.asarray(target) - pos)),
+            [_to("body", body, "pos", pos, target)])
+
+    # -- palm, wrist, arm -------------------------------------------------------------------
+    b = [_scale("body", "palm", "mass", r.get("body", "palm", "mass"), MASS_EPS),
+         _scale("body", "palm", "inertia", r.get("body", "palm", "inertia"), MASS_EPS),
+         _scale("body", "palm", "pos", r.get("body", "palm", "pos"), 0.0),
+         _to("site", "S_grasp", "pos", r.get("site", "S_grasp", "pos"), asm.gripper.grasp_site_in_palm)]
+    for geom in ("C_palm0", "C_palm1"):
+        b.append(_scale("geom", geom, "size", r.get("geom", geom, "size"), EPS))
+    grown, sw = _grow_gripper_part(r, asm.gripper.part_bodies["base"])
+    add("palm_shape", "palm", "palm boxes and mass shrink, the gripper base grows, S_grasp moves "
+        "to the gripper's grip site", "palm box half-width (m)",
+        r.get("geom", "C_palm0", "size")[0], EPS * r.get("geom", "C_palm0", "size")[0], b + grown, sw)
+
+    b = []
+    for joint in ("WRJ1", "WRJ0"):
+        b += joint_freeze(joint)
+    b.append(_scale("geom", "C_wrist", "size", r.get("geom", "C_wrist", "size"), EPS))
+    b.append(_scale("body", "wrist", "mass", r.get("body", "wrist", "mass"), MASS_EPS))
+    b.append(_scale("body", "wrist", "inertia", r.get("body", "wrist", "inertia"), MASS_EPS))
+    wr = r.get("joint", "WRJ0", "range")
+    add("wrist_joints", "wrist", "WRJ1/WRJ0 freeze; the wrist shrinks", "WRJ0 range width (rad)",
+        wr[1] - wr[0], 0.0, b)
+
+    wrist_pos = r.get("body", "wrist", "pos")
+    b = [_scale("body", "wrist", "pos", wrist_pos, 0.0),
+         _scale("body", "forearm", "mass", r.get("body", "forearm", "mass"), MASS_EPS),
+         _scale("body", "forearm", "inertia", r.get("body", "forearm", "inertia"), MASS_EPS),
+         _scale("body", "forearm", "ipos", r.get("body", "forearm", "ipos"), 0.0)]
+    for geom in r.body_geoms("forearm"):
+        b.append(_scale("geom", geom, "pos", r.get("geom", geom, "pos"), 0.0))
+        if not _is_visual(r, geom):
+            b.append(_scale("geom", geom, "size", r.get("geom", geom, "size"), EPS))
+    add("arm_length", "arm", "forearm shrinks; the palm closes onto the robot flange",
+        "forearm length (m)", float(np.linalg.norm(wrist_pos)), 0.0, b)
+
+    b = []
+    for joint in asm.task.arm_joints:
+        b += joint_freeze(joint)
+    for joint, act, home, rng in zip(asm.arm.joints, asm.arm.actuators, asm.home_q, asm.arm.ranges,
+                                     strict=True):
+        b.append(FieldBinding("joint", joint, "range", (0, 1), (home, home), tuple(rng)))
+        b.append(FieldBinding("actuator", act, "ctrlrange", (0, 1), (home, home), tuple(rng)))
+    add("elbow_joint_range", "arm",
+        "ADROIT arm joints freeze; the virtual confinement of the robot opens from its home "
+        "posture to robosuite's joint ranges", "robot joint range, mean width (rad)", 0.0,
+        float(np.mean([rg[1] - rg[0] for rg in asm.arm.ranges])), b)
+
+    names = parameter_names(asm.robot)
+    missing = [n for n in names if n not in params]
+    if missing or len(params) != len(names):
+        raise AssertionError(f"evolution table incomplete: missing {missing}")
+    return EvolutionSpace(asm.robot, [params[n] for n in names])
+
+
+def _finger_joints(f: str) -> tuple[str, ...]:
+    from herd_core.tasks.base import FINGER_JOINTS
+
+    return FINGER_JOINTS[f]
+
+
+def _grow_gripper_part(r: _Reader, bodies: Iterable[str]
+                       ) -> tuple[list[FieldBinding], list[SwitchBinding]]:
+    """Grow a gripper part from ε to robosuite's: collision primitive sizes, masses, inertias.
+
+    Mesh collision hulls cannot be resized in place; they switch on at
+    MESH_COLLISION_THRESHOLD (their collision flags are off below it).
+    """
+    out, switches = [], []
+    for body in bodies:
+        mass = r.get("body", body, "mass")
+        inertia = r.get("body", body, "inertia")
+        out.append(FieldBinding("body", body, "mass", (0,), tuple(mass * MASS_EPS), tuple(mass)))
+        out.append(FieldBinding("body", body, "inertia", (0, 1, 2), tuple(inertia * MASS_EPS),
+                                tuple(inertia)))
+        for geom in r.body_geoms(body):
+            g = r.spec.geom(geom)
+            if _is_visual(r, geom):
+                continue
+            if g.type == mujoco.mjtGeom.mjGEOM_MESH:
+                switches.append(SwitchBinding("geom", geom, "contype", MESH_COLLISION_THRESHOLD, 0, g.contype))
+                switches.append(SwitchBinding("geom", geom, "conaffinity", MESH_COLLISION_THRESHOLD, 0,
+                                              g.conaffinity))
+                continue
+            size = r.get("geom", geom, "size")
+            n = {mujoco.mjtGeom.mjGEOM_SPHERE: 1, mujoco.mjtGeom.mjGEOM_CAPSULE: 2,
+                 mujoco.mjtGeom.mjGEOM_CYLINDER: 2}.get(g.type, 3)
+            out.append(FieldBinding("geom", geom, "size", tuple(range(n)),
+                                    tuple(size[:n] * EPS), tuple(size[:n])))
+    return out, switches

@@ -1,0 +1,730 @@
+"""Where the target robot stands, and its home posture, for each (task, robot).
+
+In the combined scene the ADROIT arm root (gym's ``forearm`` body, which still carries the hand's
+own arm joints) is fixed to the robot's flange ``ee_body`` through ``MOUNT_FRAME[robot]``, and the
+robot base is placed at ``BASE_POSE[(task, robot)]``. ``HOME_QPOS[(task, robot)]`` is the arm posture
+that puts the forearm exactly where gym has it, so that at alpha = 0 the hand sees its original world.
+
+Criteria the constants satisfy (all checked by ``python -m herd_core.assembly.placement``, which
+recomputes and prints them, and by tests/test_targets.py):
+
+1. Home is exact: at ``HOME_QPOS`` the forearm body sits at gym's forearm pose (residual <= 1e-9 m
+   and 1e-9 rad; the final posture is polished by IK in the combined scene itself).
+2. Joint-limit margin at home >= 0.3 rad where possible (the search maximises it).
+3. No contact involving a robot geom at rest, over the task's randomised scene states (door frame
+   positions, object positions, board heights), hand-robot pairs excluded as in the assembly.
+4. Reach at alpha = 1: the hand's forearm and wrist shrink away and the gripper sits on the flange,
+   so the flange must carry robosuite's grip site (``eef``) to the task's workspace. Workspace
+   points come from the gym env sources (``gymnasium_robotics/envs/adroit_hand/*.py``,
+   ``reset_model`` ranges) and the scene XMLs; see :func:`workspace_targets`. Each is solved
+   with the gripper pointing along the forearm's rest orientation (the DAPG experts keep the hand
+   axis within about +-20 deg of it), and table-level grasp points also pitched down by 0.75 rad
+   (the ADROIT arm's own ARRx limit). Every target must be reached with IK residual <= 1 mm.
+
+The search (:func:`search_placement`) is a coarse grid over base position and yaw, a damped least
+squares IK for the home posture per candidate (several seeds, null-space pull toward robosuite's
+``init_qpos``), reach IK seeded from home, then a contact/clearance check in the combined scene for
+the best candidates and a local refinement around the winner. The score is the smaller of the
+joint margin at home and the joint margin over all reach solutions, minus a penalty for reach
+postures in which robot links touch the scene; ties go to larger clearance.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from herd_core.assembly.targets import ROBOTS, ArmInfo, arm_spec, attach_unprefixed, gripper_spec
+from herd_core.assets import adroit_asset_dir
+from herd_core.kinematics import body_pose, quat_error, solve_pose_ik
+
+TASKS: tuple[str, ...] = ("door", "hammer", "relocate")
+FOREARM_BODY = "forearm"
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+# gym's forearm pose, as written in gymnasium_robotics/envs/assets/adroit_hand/adroit_{task}.xml:
+# <body name="forearm" pos="0 -0.7 0.2" euler="-1.57 0 3.14"> (compiler angle="radian", eulerseq
+# "xyz"), identical in all three tasks. The exact target is always read from the compiled XML
+# (gym_forearm_pose); these literals are the provenance and are checked against it in the tests.
+GYM_FOREARM_POSE: dict[str, tuple[Vec3, Vec3]] = {
+    "door": ((0.0, -0.7, 0.2), (-1.57, 0.0, 3.14)),
+    "hammer": ((0.0, -0.7, 0.2), (-1.57, 0.0, 3.14)),
+    "relocate": ((0.0, -0.7, 0.2), (-1.57, 0.0, 3.14)),
+}
+
+# Pose (pos, quat wxyz) of the forearm frame in the flange (ee_body) frame. Both robots: at the
+# flange, rotated pi about the flange z axis, so forearm z (the hand's long axis, pointing from the
+# forearm to the fingers) = flange z (the gripper's approach axis). Sawyer's choice is the one
+# measured in alpha0-feasibility.md. Jaco gets the same frame because robosuite models both
+# flanges alike: each gripper mounts at identity on right_hand, closes along right_hand's y axis
+# and has its eef (grip site) at Rz(-90 deg) and +z (0.109 m Rethink, 0.1775 m Jaco) in the
+# right_hand frame (GripperInfo.mount_*/eef_*). The same mount therefore gives both grippers the
+# same pose relative to the hand: closing axis along the palm normal (forearm y), Jaco's thumb on
+# the back-of-hand side and its two fingers on the palm side.
+MOUNT_FRAME: dict[str, tuple[Vec3, Quat]] = {
+    "sawyer": ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+    "jaco": ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+}
+
+# Base placement: (pos of robot0_base in the world, yaw about world z in rad). Computed by
+# ``python -m herd_core.assembly.placement`` (search_placement); the printout also gives margins,
+# clearances and reach residuals.
+BASE_POSE: dict[tuple[str, str], tuple[Vec3, float]] = {
+    ("door", "sawyer"): ((0.0, -1.2, -0.4), math.pi / 2),
+    ("hammer", "sawyer"): ((0.0, -1.2, -0.4), math.pi / 2),
+    ("relocate", "sawyer"): ((0.0, -1.2, -0.4), math.pi / 2),
+    ("door", "jaco"): ((0.0, -1.2, -0.4), math.pi / 2),
+    ("hammer", "jaco"): ((0.0, -1.2, -0.4), math.pi / 2),
+    ("relocate", "jaco"): ((0.0, -1.2, -0.4), math.pi / 2),
+}
+
+# Home arm posture (robot0_ joints in ArmInfo.joint_names order), polished in the combined scene.
+HOME_QPOS: dict[tuple[str, str], tuple[float, ...]] = {
+    ("door", "sawyer"): (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, -1.57),
+    ("hammer", "sawyer"): (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, -1.57),
+    ("relocate", "sawyer"): (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, -1.57),
+    ("door", "jaco"): (3.192, 3.68, 0.0, 1.17, 0.05, 3.76, 3.142),
+    ("hammer", "jaco"): (3.192, 3.68, 0.0, 1.17, 0.05, 3.76, 3.142),
+    ("relocate", "jaco"): (3.192, 3.68, 0.0, 1.17, 0.05, 3.76, 3.142),
+}
+
+# How far table-level grasp points are also checked pitched down (rad): the ADROIT arm's ARRx
+# range is +-0.75 rad (adroit_door.xml / adroit_relocate.xml), the most the source hand can pitch.
+APPROACH_PITCH = 0.75
+REACH_TOL = 1e-3  # m and rad: IK residual accepted for a workspace target
+MIN_MARGIN = 0.3  # rad: wanted joint-limit margin at home
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+# --------------------------------------------------------------------------------------------
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Quaternion (wxyz) of a rotation by ``yaw`` about world z."""
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def _mat(quat: Sequence[float]) -> np.ndarray:
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(quat, float))
+    return m.reshape(3, 3)
+
+
+def _quat(mat: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(mat, float).reshape(-1))
+    return q
+
+
+def _mul_quat(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mulQuat(q, np.asarray(a, float), np.asarray(b, float))
+    return q
+
+
+def _inv_quat(a: Sequence[float]) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_negQuat(q, np.asarray(a, float))
+    return q
+
+
+def gym_scene_path(task: str) -> Path:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    return adroit_asset_dir() / f"adroit_{task}.xml"
+
+
+def gym_forearm_pose(task: str) -> tuple[np.ndarray, np.ndarray]:
+    """World pose (pos, quat) of gym's ``forearm`` body with its joints at zero, as MuJoCo compiles it."""
+    m = mujoco.MjModel.from_xml_path(str(gym_scene_path(task)))
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    return body_pose(m, d, FOREARM_BODY)
+
+
+def flange_pose_for_forearm(
+    robot: str, forearm_pos: Sequence[float], forearm_quat: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """World pose of the flange that puts the forearm frame at the given pose (F = E * M)."""
+    m_pos, m_quat = MOUNT_FRAME[robot]
+    e_quat = _mul_quat(forearm_quat, _inv_quat(m_quat))
+    e_pos = np.asarray(forearm_pos, float) - _mat(e_quat) @ np.asarray(m_pos, float)
+    return e_pos, e_quat
+
+
+def grip_site_in_flange(robot: str) -> np.ndarray:
+    """robosuite's grip site (gripper ``eef``) in the flange frame, with the gripper mounted."""
+    _, g = gripper_spec(robot)
+    return np.asarray(g.mount_pos) + _mat(g.mount_quat) @ np.asarray(g.eef_pos)
+
+
+# --------------------------------------------------------------------------------------------
+# The combined scene (throwaway version of the assembly: no gripper, robosuite torque motors)
+# --------------------------------------------------------------------------------------------
+
+
+def _subtree_bodies(body: mujoco.MjsBody) -> list[str]:
+    return [body.name] + [b.name for b in body.find_all(mujoco.mjtObj.mjOBJ_BODY)]
+
+
+def _hand_assets(forearm: mujoco.MjsBody) -> tuple[set[str], set[str]]:
+    geoms = forearm.find_all(mujoco.mjtObj.mjOBJ_GEOM)
+    sites = forearm.find_all(mujoco.mjtObj.mjOBJ_SITE)
+    meshes = {g.meshname for g in geoms} - {""}
+    materials = ({g.material for g in geoms} | {s.material for s in sites}) - {""}
+    return meshes, materials
+
+
+def attach_adroit_to_robot(
+    scene: mujoco.MjSpec,
+    task: str,
+    robot: str,
+    *,
+    base_pose: tuple[Sequence[float], float] | None = None,
+    exclude_hand_robot: bool = True,
+) -> ArmInfo:
+    """Replace gym's free-standing hand in ``scene`` by the hand mounted on the target arm.
+
+    ``scene`` is gym's task scene (``MjSpec.from_file(gym_scene_path(task))``), edited in place:
+    its ``forearm`` subtree is deleted, the arm (robosuite model, torque motors, ``robot0_``
+    names) is attached at ``base_pose`` (default ``BASE_POSE[(task, robot)]``), and a fresh copy of
+    gym's ``forearm`` subtree, with its actuators, tendons, sensors and contact pairs and its
+    original names, is attached to the flange at ``MOUNT_FRAME[robot]``. With
+    ``exclude_hand_robot`` every hand body / arm body pair gets a contact exclude (the hand's
+    collision geoms would otherwise touch the flange links, HERD appendix "Disabling Collision").
+    The arm's joints stay at qpos0 = 0; write the home posture after every reset.
+    Returns the arm's :class:`ArmInfo`.
+    """
+    hand = mujoco.MjSpec.from_file(str(gym_scene_path(task)))
+    forearm = hand.body(FOREARM_BODY)
+    meshes, materials = _hand_assets(forearm)
+    # attach copies every asset of the child spec, and the scene holds the same names: keep in
+    # the hand copy only what the hand uses, and drop those from the scene before re-adding them.
+    textures = {t for mat in materials for t in hand.material(mat).textures} - {""}
+    for kind, keep in ((hand.meshes, meshes), (hand.materials, materials), (hand.textures, textures)):
+        for asset in list(kind):
+            if asset.name not in keep:
+                hand.delete(asset)
+    for asset in list(hand.hfields) + list(hand.skins):
+        hand.delete(asset)
+
+    scene.delete(scene.body(FOREARM_BODY))
+    still_used_meshes = {g.meshname for g in scene.geoms}
+    still_used_mats = {g.material for g in scene.geoms} | {s.material for s in scene.sites}
+    for name in meshes - still_used_meshes:
+        scene.delete(scene.mesh(name))
+    for name in materials - still_used_mats:
+        scene.delete(scene.material(name))
+    for name in textures:
+        tex = scene.texture(name)
+        if tex is not None and not any(name in mat.textures for mat in scene.materials):
+            scene.delete(tex)
+
+    arm, info = arm_spec(robot)
+    pos, yaw = base_pose if base_pose is not None else BASE_POSE[(task, robot)]
+    attach_unprefixed(
+        scene.worldbody.add_frame(pos=list(map(float, pos)), quat=list(yaw_quat(yaw))),
+        arm.body(info.root_body),
+    )
+
+    # The forearm is given by euler in the XML; switch to quat or the euler would win.
+    forearm.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+    forearm.pos = [0.0, 0.0, 0.0]
+    forearm.quat = [1.0, 0.0, 0.0, 0.0]
+    m_pos, m_quat = MOUNT_FRAME[robot]
+    attach_unprefixed(scene.body(info.ee_body).add_frame(pos=list(m_pos), quat=list(m_quat)), forearm)
+
+    if exclude_hand_robot:
+        hand_bodies = _subtree_bodies(scene.body(FOREARM_BODY))
+        for hb, rb in itertools.product(hand_bodies, info.link_bodies):
+            scene.add_exclude(bodyname1=hb, bodyname2=rb)
+    return info
+
+
+def build_check_model(
+    task: str, robot: str, base_pose: tuple[Sequence[float], float] | None = None
+) -> tuple[mujoco.MjModel, ArmInfo]:
+    """Compile gym's ``task`` scene with the hand mounted on ``robot`` (see attach_adroit_to_robot)."""
+    scene = mujoco.MjSpec.from_file(str(gym_scene_path(task)))
+    info = attach_adroit_to_robot(scene, task, robot, base_pose=base_pose)
+    return scene.compile(), info
+
+
+def set_base_pose(model: mujoco.MjModel, info: ArmInfo, base_pose: tuple[Sequence[float], float]) -> None:
+    """Move the arm base of a compiled check/assembly model in place (model state, no recompile)."""
+    bid = model.body(info.root_body).id
+    model.body_pos[bid] = np.asarray(base_pose[0], float)
+    model.body_quat[bid] = yaw_quat(base_pose[1])
+
+
+# --------------------------------------------------------------------------------------------
+# Workspace
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WorkspaceTarget:
+    """A point the gripper's grip site must reach at alpha = 1, with the approach to use.
+
+    ``approach`` is "forearm" (the forearm's rest orientation) or "pitched" (that, pitched down
+    by APPROACH_PITCH about world x). ``scene_state`` lists (body, pos) overrides that put the
+    scene in the randomised state this target belongs to (e.g. where the door frame is).
+    """
+
+    label: str
+    grip_pos: Vec3
+    approach: str
+    scene_state: tuple[tuple[str, Vec3], ...] = ()
+
+
+def _corners(lo: Sequence[float], hi: Sequence[float]) -> list[np.ndarray]:
+    return [np.array(c, float) for c in itertools.product(*zip(lo, hi, strict=True))]
+
+
+def _site_after(m: mujoco.MjModel, state: dict[str, np.ndarray], site: str) -> np.ndarray:
+    """World position of ``site`` with bodies moved as in ``state`` (``m`` is restored)."""
+    saved = {b: np.array(m.body_pos[m.body(b).id]) for b in state}
+    for body, pos in state.items():
+        m.body_pos[m.body(body).id] = pos
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    for body, pos in saved.items():
+        m.body_pos[m.body(body).id] = pos
+    return np.array(d.site(site).xpos)
+
+
+def _v3(a: Iterable[float]) -> Vec3:
+    x, y, z = (float(v) for v in a)
+    return (x, y, z)
+
+
+def workspace_targets(task: str) -> tuple[WorkspaceTarget, ...]:
+    """Grip-site targets covering ``task``'s workspace (sources in the comments)."""
+    out: list[WorkspaceTarget] = []
+    gym = mujoco.MjModel.from_xml_path(str(gym_scene_path(task)))
+    if task == "door":
+        # adroit_door.py reset_model: frame body_pos x ~ U(-0.3, -0.2), y ~ U(0.25, 0.35),
+        # z ~ U(0.252, 0.35). Target: the handle site S_handle, at the corners and the centre.
+        lo, hi = (-0.3, 0.25, 0.252), (-0.2, 0.35, 0.35)
+        frames = _corners(lo, hi) + [(np.array(lo) + np.array(hi)) / 2]
+        for i, f in enumerate(frames):
+            handle = _site_after(gym, {"frame": f}, "S_handle")
+            out.append(WorkspaceTarget(f"handle{i}", _v3(handle), "forearm", (("frame", _v3(f)),)))
+    elif task == "hammer":
+        # adroit_hammer.xml: the hammer ("Object") lies at (0, -0.2, 0.035), handle along x.
+        # adroit_hammer.py reset_model: nail_board z ~ U(0.1, 0.25); the nail head is site S_target.
+        handle = np.array([0.0, -0.2, 0.035])
+        out.append(WorkspaceTarget("tool", _v3(handle), "forearm"))
+        out.append(WorkspaceTarget("tool", _v3(handle), "pitched"))
+        out.append(WorkspaceTarget("tool_lifted", _v3(handle + [0, 0, 0.15]), "forearm"))
+        for z in (0.1, 0.175, 0.25):
+            nail = _site_after(gym, {"nail_board": np.array([0.05, 0.0, z])}, "S_target")
+            board = (("nail_board", (0.05, 0.0, z)),)
+            out.append(WorkspaceTarget(f"nail_z{z:g}", _v3(nail), "forearm", board))
+    elif task == "relocate":
+        # adroit_relocate.py reset_model: Object x ~ U(-0.15, 0.15), y ~ U(-0.15, 0.3), z = 0.035
+        # (the XML's); target site x, y ~ U(-0.2, 0.2), z ~ U(0.15, 0.35).
+        objs = _corners((-0.15, -0.15), (0.15, 0.3)) + [np.array([0.0, 0.075])]
+        for i, (x, y) in enumerate(objs):
+            p = (float(x), float(y), 0.035)
+            state = (("Object", p),)
+            out.append(WorkspaceTarget(f"object{i}", p, "forearm", state))
+            out.append(WorkspaceTarget(f"object{i}", p, "pitched", state))
+        goals = _corners((-0.2, -0.2, 0.15), (0.2, 0.2, 0.35)) + [np.array([0.0, 0.0, 0.25])]
+        for i, g in enumerate(goals):
+            out.append(WorkspaceTarget(f"goal{i}", _v3(g), "forearm"))
+    else:
+        raise ValueError(f"unknown task {task!r}")
+    return tuple(out)
+
+
+def approach_quat(forearm_quat: Sequence[float], approach: str) -> np.ndarray:
+    """World orientation of the forearm frame for an approach (see WorkspaceTarget), given the
+    forearm's rest orientation (``gym_forearm_pose(task)[1]``)."""
+    fq = np.asarray(forearm_quat, float)
+    if approach == "forearm":
+        return fq
+    if approach == "pitched":
+        # Rotating about world x by -pitch tilts forearm z (world +y at rest) down toward -z.
+        pitch = np.array([math.cos(-APPROACH_PITCH / 2), math.sin(-APPROACH_PITCH / 2), 0.0, 0.0])
+        return _mul_quat(pitch, fq)
+    raise ValueError(f"unknown approach {approach!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReachResult:
+    label: str
+    approach: str
+    pos_err: float
+    rot_err: float
+    margin: float  # min joint-limit margin of the IK solution (rad)
+    robot_contacts: int  # contacts of robot geoms with the scene in that posture
+    q: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class PlacementReport:
+    task: str
+    robot: str
+    base_pose: tuple[Vec3, float]
+    home_qpos: tuple[float, ...]
+    home_pos_err: float
+    home_rot_err: float
+    home_margins: tuple[float, ...]
+    rest_contacts: int  # over all randomised scene states
+    rest_clearance: float  # smallest robot-geom / scene-geom distance at rest (m, capped at 0.2)
+    reach: tuple[ReachResult, ...]
+
+    @property
+    def home_margin(self) -> float:
+        return min(self.home_margins)
+
+    @property
+    def reach_ok(self) -> bool:
+        return all(r.pos_err <= REACH_TOL and r.rot_err <= REACH_TOL for r in self.reach)
+
+    @property
+    def reach_margin(self) -> float:
+        return min((r.margin for r in self.reach), default=math.inf)
+
+    @property
+    def reach_contacts(self) -> int:
+        return sum(r.robot_contacts > 0 for r in self.reach)
+
+    @property
+    def score(self) -> float:
+        return min(self.home_margin, self.reach_margin) - 0.1 * self.reach_contacts
+
+    def summary(self) -> str:
+        worst = max(self.reach, key=lambda r: r.pos_err, default=None)
+        return (
+            f"{self.task:8s} {self.robot:6s} base={tuple(round(v, 3) for v in self.base_pose[0])} "
+            f"yaw={math.degrees(self.base_pose[1]):.0f}deg  home err {self.home_pos_err:.1e} m "
+            f"{self.home_rot_err:.1e} rad, margin {self.home_margin:.2f} rad, rest contacts "
+            f"{self.rest_contacts}, clearance {self.rest_clearance * 100:.1f} cm | reach "
+            f"{sum(r.pos_err <= REACH_TOL and r.rot_err <= REACH_TOL for r in self.reach)}"
+            f"/{len(self.reach)} (worst {worst.pos_err if worst else 0:.1e} m), margin "
+            f"{self.reach_margin:.2f} rad, postures touching the scene {self.reach_contacts}"
+        )
+
+
+def _wrap_continuous(q: np.ndarray, info: ArmInfo) -> np.ndarray:
+    """Shift joints whose range spans more than 2 pi by +-2 pi toward the range centre."""
+    q = np.array(q, float)
+    for i, (lo, hi) in enumerate(info.joint_ranges):
+        if hi - lo <= 2 * math.pi:
+            continue
+        options = [q[i] + k * 2 * math.pi for k in (-1, 0, 1)]
+        options = [v for v in options if lo <= v <= hi]
+        q[i] = max(options, key=lambda v: min(v - lo, hi - v))
+    return q
+
+
+def _robot_geoms(model: mujoco.MjModel, info: ArmInfo) -> np.ndarray:
+    bodies = {model.body(b).id for b in info.link_bodies}
+    return np.array([g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in bodies])
+
+
+def _robot_contacts(model: mujoco.MjModel, data: mujoco.MjData, robot_geoms: set[int]) -> int:
+    return sum(
+        int(data.contact.geom1[i]) in robot_geoms or int(data.contact.geom2[i]) in robot_geoms
+        for i in range(data.ncon)
+    )
+
+
+def _collides(model: mujoco.MjModel, g1: int, g2: int) -> bool:
+    return bool(
+        (model.geom_contype[g1] & model.geom_conaffinity[g2])
+        or (model.geom_contype[g2] & model.geom_conaffinity[g1])
+    )
+
+
+def _clearance(model: mujoco.MjModel, data: mujoco.MjData, info: ArmInfo, cap: float = 0.2) -> float:
+    """Smallest distance between a colliding robot geom and a colliding non-robot, non-hand geom."""
+    robot = set(_robot_geoms(model, info).tolist())
+    hand_bodies = {model.body(FOREARM_BODY).id}
+    hand_bodies |= {b for b in range(model.nbody) if _is_below(model, b, model.body(FOREARM_BODY).id)}
+    others = [
+        g for g in range(model.ngeom)
+        if g not in robot and int(model.geom_bodyid[g]) not in hand_bodies
+    ]
+    best = cap
+    fromto = np.zeros(6)
+    for g1 in robot:
+        for g2 in others:
+            if _collides(model, g1, g2):
+                best = min(best, mujoco.mj_geomDistance(model, data, g1, g2, cap, fromto))
+    return float(best)
+
+
+def _is_below(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
+    while body > 0:
+        if body == ancestor:
+            return True
+        body = int(model.body_parentid[body])
+    return False
+
+
+def _scene_states(targets: Sequence[WorkspaceTarget]) -> list[tuple[tuple[str, Vec3], ...]]:
+    states = {t.scene_state for t in targets}
+    return [()] + sorted(s for s in states if s)
+
+
+def _apply_state(model: mujoco.MjModel, defaults: dict[str, np.ndarray], state: Iterable) -> None:
+    for body, pos in defaults.items():
+        model.body_pos[model.body(body).id] = pos
+    for body, pos in state:
+        model.body_pos[model.body(body).id] = pos
+
+
+def evaluate_placement(
+    task: str,
+    robot: str,
+    base_pose: tuple[Sequence[float], float],
+    home_qpos: Sequence[float],
+    *,
+    model: mujoco.MjModel | None = None,
+    info: ArmInfo | None = None,
+) -> PlacementReport:
+    """Check a placement against the criteria of this module (see the module docstring).
+
+    ``model``/``info`` may pass a compiled check model of the same (task, robot) to reuse; its
+    base is moved to ``base_pose`` and its randomised bodies restored afterwards.
+    """
+    if model is None or info is None:
+        model, info = build_check_model(task, robot, base_pose)
+    set_base_pose(model, info, base_pose)
+    targets = workspace_targets(task)
+    state_bodies = {b for t in targets for b, _ in t.scene_state}
+    defaults = {b: np.array(model.body_pos[model.body(b).id]) for b in state_bodies}
+    d = mujoco.MjData(model)
+    qadr = np.array([model.jnt_qposadr[model.joint(j).id] for j in info.joint_names])
+    robot_geoms = set(_robot_geoms(model, info).tolist())
+    q_home = np.asarray(home_qpos, float)
+
+    fpos, fquat = gym_forearm_pose(task)
+    d.qpos[qadr] = q_home
+    mujoco.mj_kinematics(model, d)
+    pos, quat = body_pose(model, d, FOREARM_BODY)
+    home_pos_err = float(np.linalg.norm(pos - fpos))
+    home_rot_err = float(np.linalg.norm(quat_error(fquat, quat)))
+
+    rest_contacts = 0
+    clearance = math.inf
+    for state in _scene_states(targets):
+        _apply_state(model, defaults, state)
+        d.qpos[:] = model.qpos0
+        d.qpos[qadr] = q_home
+        mujoco.mj_forward(model, d)
+        rest_contacts += _robot_contacts(model, d, robot_geoms)
+        clearance = min(clearance, _clearance(model, d, info))
+
+    grip = grip_site_in_flange(robot)
+    reach: list[ReachResult] = []
+    for t in targets:
+        _apply_state(model, defaults, t.scene_state)
+        _, e_quat = flange_pose_for_forearm(robot, np.zeros(3), approach_quat(fquat, t.approach))
+        e_pos = np.asarray(t.grip_pos) - _mat(e_quat) @ grip
+        d.qpos[:] = model.qpos0
+        q, pe, re = solve_pose_ik(model, d, info.joint_names, info.ee_body, e_pos, e_quat, q_home,
+                                  pos_tol=1e-9, rot_tol=1e-9, max_iters=300)
+        d.qpos[qadr] = q
+        mujoco.mj_forward(model, d)
+        reach.append(ReachResult(t.label, t.approach, pe, re, float(info.joint_margin(q).min()),
+                                 _robot_contacts(model, d, robot_geoms), tuple(map(float, q))))
+    _apply_state(model, defaults, ())
+    return PlacementReport(
+        task=task, robot=robot,
+        base_pose=(_v3(base_pose[0]), float(base_pose[1])),
+        home_qpos=tuple(map(float, q_home)),
+        home_pos_err=home_pos_err, home_rot_err=home_rot_err,
+        home_margins=tuple(map(float, info.joint_margin(q_home))),
+        rest_contacts=rest_contacts, rest_clearance=float(clearance),
+        reach=tuple(reach),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Search
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    base: tuple[Vec3, float]
+    q_home: np.ndarray
+    home_margin: float
+    reach_margin: float
+    reach_ok: bool
+
+
+def _to_base(base: tuple[Sequence[float], float], pos: np.ndarray, quat: np.ndarray):
+    inv = yaw_quat(-base[1])
+    return _mat(inv) @ (np.asarray(pos) - np.asarray(base[0])), _mul_quat(inv, quat)
+
+
+def _home_ik(arm_m: mujoco.MjModel, info: ArmInfo, base, e_pos, e_quat) -> tuple[np.ndarray, float]:
+    """Best home posture for a base (max joint margin among exact solutions); margin -inf if none."""
+    d = mujoco.MjData(arm_m)
+    p, q = _to_base(base, e_pos, e_quat)
+    rng = np.array(info.joint_ranges)
+    centre = rng.mean(axis=1)
+    init = np.array(info.init_qpos)
+    best, best_margin = init, -math.inf
+    for seed, rest in ((init, init), (init, centre), (centre, init)):
+        sol, pe, re = solve_pose_ik(arm_m, d, info.joint_names, info.ee_body, p, q, seed,
+                                    pos_tol=1e-10, rot_tol=1e-10, max_iters=150,
+                                    rest_q=rest, rest_gain=0.2)
+        if pe > 1e-6 or re > 1e-6:
+            continue
+        sol = _wrap_continuous(sol, info)
+        margin = float(info.joint_margin(sol).min())
+        if margin > best_margin:
+            best, best_margin = sol, margin
+    return best, best_margin
+
+
+def _reach_ik(arm_m, info: ArmInfo, base, q_home, flange_targets) -> tuple[bool, float]:
+    d = mujoco.MjData(arm_m)
+    ok, margin = True, math.inf
+    for e_pos, e_quat in flange_targets:
+        p, q = _to_base(base, e_pos, e_quat)
+        sol, pe, re = solve_pose_ik(arm_m, d, info.joint_names, info.ee_body, p, q, q_home,
+                                    pos_tol=1e-6, rot_tol=1e-6, max_iters=150)
+        if pe > REACH_TOL or re > REACH_TOL:
+            ok = False
+        margin = min(margin, float(info.joint_margin(sol).min()))
+    return ok, margin
+
+
+def _flange_targets(task: str, robot: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    grip = grip_site_in_flange(robot)
+    fquat = gym_forearm_pose(task)[1]
+    out = []
+    for t in workspace_targets(task):
+        _, e_quat = flange_pose_for_forearm(robot, np.zeros(3), approach_quat(fquat, t.approach))
+        out.append((np.asarray(t.grip_pos) - _mat(e_quat) @ grip, e_quat))
+    return out
+
+
+def _inside_table(pos: Sequence[float]) -> bool:
+    # The ADROIT table top is the box |x|, |y| <= 0.45, z in [-0.05, 0] (adroit_*.xml "table").
+    return abs(pos[0]) < 0.5 and abs(pos[1]) < 0.5 and pos[2] < 0.05
+
+
+def search_placement(
+    task: str,
+    robot: str,
+    *,
+    xs: Sequence[float] = (-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6),
+    ys: Sequence[float] = (-1.4, -1.2, -1.0, -0.8, -0.6, -0.4, -0.2),
+    zs: Sequence[float] = (-0.6, -0.4, -0.2, 0.0),
+    yaws_deg: Sequence[float] = (-135, -90, -45, 0, 45, 90, 135, 180),
+    n_check: int = 12,
+    verbose: bool = False,
+) -> tuple[tuple[Vec3, float], tuple[float, ...], PlacementReport]:
+    """Grid + IK search for (task, robot); returns (base_pose, home_qpos, report)."""
+    arm, info = arm_spec(robot)
+    arm_m = arm.compile()
+    fpos, fquat = gym_forearm_pose(task)
+    e_pos, e_quat = flange_pose_for_forearm(robot, fpos, fquat)
+    flange_targets = _flange_targets(task, robot)
+
+    def candidates(grid: Iterable[tuple[float, float, float, float]]) -> list[_Candidate]:
+        out = []
+        for x, y, z, yaw in grid:
+            base = ((float(x), float(y), float(z)), float(yaw))
+            if _inside_table(base[0]):
+                continue
+            q_home, margin = _home_ik(arm_m, info, base, e_pos, e_quat)
+            if margin == -math.inf:
+                continue
+            out.append(_Candidate(base, q_home, margin, math.nan, False))
+        out.sort(key=lambda c: -c.home_margin)
+        with_reach = []
+        for c in out[: 4 * n_check]:
+            ok, rmargin = _reach_ik(arm_m, info, c.base, c.q_home, flange_targets)
+            with_reach.append(_Candidate(c.base, c.q_home, c.home_margin, rmargin, ok))
+        with_reach.sort(key=lambda c: (not c.reach_ok, -min(c.home_margin, c.reach_margin)))
+        return with_reach
+
+    coarse = candidates(
+        (x, y, z, math.radians(a)) for x, y, z, a in itertools.product(xs, ys, zs, yaws_deg)
+    )
+    if not coarse:
+        raise RuntimeError(f"no base in the grid reaches the home pose for {task}/{robot}")
+    # Local refinement around the best few coarse candidates.
+    fine_grid = []
+    for c in coarse[:3]:
+        (x0, y0, z0), yaw0 = c.base
+        for dx, dy, dz, da in itertools.product((-0.1, 0, 0.1), (-0.1, 0, 0.1), (-0.1, 0, 0.1),
+                                                (-15, 0, 15)):
+            fine_grid.append((round(x0 + dx, 3), round(y0 + dy, 3), round(z0 + dz, 3),
+                              yaw0 + math.radians(da)))
+    ranked = candidates(dict.fromkeys(fine_grid)) + coarse
+    ranked.sort(key=lambda c: (not c.reach_ok, -min(c.home_margin, c.reach_margin)))
+
+    model, _ = build_check_model(task, robot, ranked[0].base)
+    best: tuple[float, float, PlacementReport] | None = None
+    for c in ranked[:n_check]:
+        q = polish_home(model, info, task, c.base, c.q_home)
+        rep = evaluate_placement(task, robot, c.base, q, model=model, info=info)
+        feasible = rep.rest_contacts == 0 and rep.reach_ok
+        key = (float(feasible), rep.score, rep.rest_clearance)
+        if verbose:
+            print("  candidate", rep.summary())
+        if best is None or key > best[:2] + (best[2].rest_clearance,):
+            best = (key[0], key[1], rep)
+    assert best is not None
+    rep = best[2]
+    return rep.base_pose, rep.home_qpos, rep
+
+
+def polish_home(
+    model: mujoco.MjModel, info: ArmInfo, task: str, base: tuple[Sequence[float], float], q0
+) -> tuple[float, ...]:
+    """Home posture from ``q0``, polished so the forearm body of ``model`` meets gym's pose exactly."""
+    set_base_pose(model, info, base)
+    fpos, fquat = gym_forearm_pose(task)
+    d = mujoco.MjData(model)
+    q, _, _ = solve_pose_ik(model, d, info.joint_names, FOREARM_BODY, fpos, fquat, q0,
+                            pos_tol=1e-13, rot_tol=1e-13, max_iters=100, polish_iters=30)
+    return tuple(map(float, _wrap_continuous(q, info)))
+
+
+def main() -> None:
+    bases: dict[tuple[str, str], tuple[Vec3, float]] = {}
+    homes: dict[tuple[str, str], tuple[float, ...]] = {}
+    reports = []
+    for robot in ROBOTS:
+        for task in TASKS:
+            base, home, rep = search_placement(task, robot)
+            bases[(task, robot)] = base
+            homes[(task, robot)] = home
+            reports.append(rep)
+            print(rep.summary(), flush=True)
+    print("\nBASE_POSE = {")
+    for k, (p, yaw) in bases.items():
+        print(f"    {k!r}: ({tuple(p)!r}, {yaw!r}),")
+    print("}\n\nHOME_QPOS = {")
+    for k, q in homes.items():
+        print(f"    {k!r}: {tuple(q)!r},")
+    print("}")
+
+
+if __name__ == "__main__":
+    main()

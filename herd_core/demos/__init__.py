@@ -1,0 +1,1 @@
+"""Human demonstrations: readers for the demonstration formats herd learns from."""

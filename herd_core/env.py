@@ -1,0 +1,181 @@
+"""The gymnasium environment of one task on one evolving robot F(α).
+
+``make_env(task, robot, alpha=..., seed=...)`` gives a plain ``gymnasium.Env`` whose
+observation and action spaces are those of the original Adroit task for every α (so a DAPG
+expert runs unchanged), with ``set_alpha`` switching the robot in place between or during
+episodes. Episodes are truncated after 200 steps. ``info["success"]`` is the per-step success
+flag of :mod:`herd_core.tasks`; the reward is the sparse one unless ``reward="dense"``.
+How actions reach the robot: :mod:`herd_core.control`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+
+from herd_core.assembly.model import EvolvableModel
+from herd_core.control import GRASP_ACTUATORS, AdroitArmKinematics, EndEffectorController
+from herd_core.tasks import FRAME_SKIP, HORIZON, make_task
+
+REWARDS = ("sparse", "dense")
+
+
+class HerdEnv(gym.Env):
+    """An Adroit task on the combined hand + robot, evolved to α."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
+
+    def __init__(self, task: str = "door", robot: str = "sawyer", alpha=None,
+                 seed: int | None = None, reward: str = "sparse", render_mode: str | None = None):
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+        self.task = make_task(task)
+        self.robot = robot
+        self.reward_type = reward
+        self.render_mode = render_mode
+        self.evolvable = EvolvableModel(task, robot)
+        self.model = self.evolvable.model
+        self.data = mujoco.MjData(self.model)
+        self.task.bind(self.model)
+        self._bind()
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(self.task.obs_dim,), dtype=np.float64)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.task.act_dim,), dtype=np.float32)
+        self._np_random, _ = seeding.np_random(seed)
+        self._steps = 0
+        self._scene: dict[str, np.ndarray] = {}
+        self._renderer = None
+        if alpha is not None:
+            self.set_alpha(alpha)
+        self.reset(seed=seed)
+
+    # -- wiring --------------------------------------------------------------------------------
+    def _bind(self) -> None:
+        m = self.model
+        asm = self.evolvable.assembly
+        jid = lambda n: m.joint(n).id  # noqa: E731
+        self._hand_qadr = np.array([m.jnt_qposadr[jid(j)] for j in self.task.hand_joints])
+        self._hand_act = np.array([m.actuator(a).id for a in self.task.actuators])
+        # Actions keep the source robot's meaning: targets in the α = 0 ctrlranges.
+        src = np.array([m.actuator_ctrlrange[i] for i in self._hand_act])
+        self._act_mid = src.mean(axis=1)
+        self._act_rng = 0.5 * (src[:, 1] - src[:, 0])
+        n_arm = len(self.task.arm_joints)
+        self._arm_slice = slice(0, n_arm)
+        self._adroit_arm_jnt = np.array([jid(j) for j in self.task.arm_joints])
+        self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
+        self._robot_jnt = np.array([jid(j) for j in asm.arm.joints])
+        self._robot_act = np.array([m.actuator(a).id for a in asm.arm.actuators])
+        self._servo_act = np.array([m.actuator(s.actuator).id for s in asm.gripper.servos if s.actuator])
+        self._servo_sign = np.array([s.close_sign for s in asm.gripper.servos if s.actuator])
+        self._forearm = m.body("forearm").id
+        self.controller = EndEffectorController(
+            model=m, arm_kin=AdroitArmKinematics(self.task.arm_joints),
+            mount_home=asm.mount_home, mount_on_flange=asm.mount_on_flange,
+            flange_body=m.body(asm.arm.ee_body).id,
+            arm_dofs=np.array([m.jnt_dofadr[j] for j in self._robot_jnt]),
+            arm_qpos=np.array([m.jnt_qposadr[j] for j in self._robot_jnt]),
+            arm_joint_ids=self._robot_jnt)
+
+    # -- the robot -------------------------------------------------------------------------------
+    @property
+    def alpha(self) -> np.ndarray:
+        return self.evolvable.alpha.copy()
+
+    @property
+    def space(self):
+        return self.evolvable.space
+
+    def set_alpha(self, alpha) -> None:
+        """Switch to the robot F(α) in place; the simulation state is kept (call reset for a
+        fresh episode). Raises ValueError for α of the wrong length, non-finite or outside [0,1]."""
+        self.evolvable.set_alpha(alpha)
+        mujoco.mj_forward(self.model, self.data)
+
+    # -- gym API ---------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._np_random, _ = seeding.np_random(seed)
+        self.evolvable.reset_data(self.data)
+        if options and "scene" in options:
+            self._scene = {k: np.asarray(v, float) for k, v in options["scene"].items()}
+            self.task.set_scene(self.model, self._scene)
+        else:
+            self._scene = self.task.randomize(self.model, self._np_random)
+        mujoco.mj_forward(self.model, self.data)
+        self._steps = 0
+        return self._observe(), {"scene": {k: v.copy() for k, v in self._scene.items()}}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        if a.shape != (self.task.act_dim,):
+            raise ValueError(f"action must have {self.task.act_dim} entries, got {a.shape}")
+        self._apply_action(a)
+        mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
+        self._steps += 1
+        result = self.task.evaluate(self.model, self.data)
+        reward = result.sparse if self.reward_type == "sparse" else result.dense
+        truncated = self._steps >= HORIZON
+        info = {"success": bool(result.success), "sparse_reward": result.sparse,
+                "dense_reward": result.dense}
+        return self._observe(), float(reward), False, truncated, info
+
+    def _apply_action(self, a: np.ndarray) -> None:
+        m, d = self.model, self.data
+        q_cmd = self._act_mid + a * self._act_rng
+        d.ctrl[self._hand_act] = q_cmd     # MuJoCo clamps to each joint's current ctrlrange
+        arm_cmd = q_cmd[self._arm_slice]
+        arm_rng = m.jnt_range[self._adroit_arm_jnt]
+        arm_servo = np.clip(arm_cmd, arm_rng[:, 0], arm_rng[:, 1])
+        d.ctrl[self._robot_act] = self.controller.joint_targets(
+            d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt])
+        if self._servo_act.size:
+            grasp = float(np.mean(a[self._grasp_idx]))
+            rng = m.actuator_ctrlrange[self._servo_act]
+            mid, half = rng.mean(axis=1), 0.5 * (rng[:, 1] - rng[:, 0])
+            d.ctrl[self._servo_act] = mid + self._servo_sign * grasp * half
+
+    def _observe(self) -> np.ndarray:
+        hand_q = self.data.qpos[self._hand_qadr].copy()
+        hand_q[self._arm_slice] = self.controller.effective_arm_q(self.data, self._forearm)
+        return self.task.observe(self.model, self.data, hand_q)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, 480, 640)
+        self._renderer.update_scene(self.data)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def make_env(task: str, robot: str, *, alpha=None, seed: int | None = None,
+             reward: str = "sparse") -> HerdEnv:
+    """The environment of ``task`` on ``robot`` at α (the source robot when omitted)."""
+    return HerdEnv(task=task, robot=robot, alpha=alpha, seed=seed, reward=reward)
+
+
+def register_envs() -> None:
+    """Register ``herd/{Task}{Robot}-v0`` ids with gymnasium (e.g. ``herd/DoorSawyer-v0``)."""
+    from herd_core.assembly.build import ROBOTS
+    from herd_core.tasks import TASKS
+
+    for task in TASKS:
+        for robot in ROBOTS:
+            env_id = f"herd/{task.capitalize()}{robot.capitalize()}-v0"
+            if env_id not in gym.registry:
+                gym.register(id=env_id, entry_point="herd_core.env:HerdEnv",
+                             kwargs={"task": task, "robot": robot}, max_episode_steps=HORIZON)
+
+
+register_envs()

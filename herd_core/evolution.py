@@ -1,0 +1,255 @@
+"""The evolution space: the paper's D robot parameters, each bound to concrete model fields.
+
+A robot is θ = (1−α)⊙θ_S + α⊙θ_T with α ∈ [0,1]^D. Every parameter owns one or more
+:class:`FieldBinding` s — a slice of one model field (``body_pos`` of ``ffmiddle``, the radius
+entry of ``geom_size`` of ``C_ffproximal`` …) with its value at the source (α_i = 0) and at the
+target (α_i = 1). Every bound value is linear in its parameter's α_i, so the table *is* the
+evolution: :meth:`EvolutionSpace.table` prints it, the explorer labels its sliders with it.
+
+Two ways to realise a robot, which must agree bit for bit (tested):
+
+* :class:`InPlaceEvolver` writes the values into a compiled ``MjModel`` (vectorised, one fancy
+  index per field); ``mj_setConst`` and the model statistics follow, so nothing is recompiled
+  when the robot changes (≈0.2 ms);
+* :meth:`EvolutionSpace.apply_to_spec` writes them into an ``MjSpec`` before compiling: the
+  from-scratch reference, and the way to export an intermediate robot as MJCF.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+# model field prefix, MjSpec accessor, name → id object type
+_KINDS = {
+    "body": ("body", mujoco.mjtObj.mjOBJ_BODY),
+    "geom": ("geom", mujoco.mjtObj.mjOBJ_GEOM),
+    "joint": ("jnt", mujoco.mjtObj.mjOBJ_JOINT),
+    "actuator": ("actuator", mujoco.mjtObj.mjOBJ_ACTUATOR),
+    "site": ("site", mujoco.mjtObj.mjOBJ_SITE),
+}
+# MjSpec attribute → model field suffix, where they differ
+_MODEL_ATTR = {"ipos": "ipos", "inertia": "inertia", "pos": "pos", "quat": "quat", "mass": "mass",
+               "size": "size", "range": "range", "ctrlrange": "ctrlrange", "gravcomp": "gravcomp"}
+
+
+@dataclass(frozen=True)
+class FieldBinding:
+    """One slice of one model field that a parameter moves linearly from source to target."""
+
+    kind: str            # body | geom | joint | actuator | site
+    name: str            # element name in the assembly
+    attr: str            # pos | quat | mass | inertia | ipos | size | range | ctrlrange
+    index: tuple[int, ...]
+    source: tuple[float, ...]
+    target: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"unknown element kind {self.kind!r}")
+        if not (len(self.index) == len(self.source) == len(self.target)):
+            raise ValueError(f"{self}: index, source and target lengths differ")
+
+    @property
+    def model_field(self) -> str:
+        return f"{_KINDS[self.kind][0]}_{_MODEL_ATTR[self.attr]}"
+
+    def value(self, a: float) -> np.ndarray:
+        # The same expression as the in-place writer (src + α·span), so both paths agree to the bit.
+        s, t = np.asarray(self.source, dtype=np.float64), np.asarray(self.target, dtype=np.float64)
+        return s + a * (t - s)
+
+    def describe(self) -> str:
+        idx = "" if len(self.index) in (1, 3, 4) and self.index == tuple(range(len(self.index))) \
+            else f"[{','.join(map(str, self.index))}]"
+        return f"{self.model_field}({self.name}){idx}"
+
+
+@dataclass(frozen=True)
+class SwitchBinding:
+    """An integer field that flips when its parameter passes a threshold.
+
+    Only used for collision flags of mesh collision geoms, whose size cannot change in place:
+    they collide once their part has grown past ``threshold`` (the one discontinuity).
+    """
+
+    kind: str
+    name: str
+    attr: str            # contype | conaffinity
+    threshold: float
+    off: int
+    on: int
+
+    @property
+    def model_field(self) -> str:
+        return f"{_KINDS[self.kind][0]}_{self.attr}"
+
+    def value(self, a: float) -> int:
+        return self.on if a >= self.threshold else self.off
+
+
+@dataclass(frozen=True)
+class EvolutionParameter:
+    """One row of the paper's table (appendix A, tables 3 and 4)."""
+
+    name: str
+    group: str                       # thumb, first finger, ..., palm, wrist, arm
+    description: str                 # what changes, in words
+    quantity: str                    # the headline quantity θ and its unit
+    theta_source: float              # θ_S of the headline quantity
+    theta_target: float              # θ_T
+    bindings: tuple[FieldBinding, ...] = field(repr=False)
+    switches: tuple[SwitchBinding, ...] = field(default=(), repr=False)
+
+    def theta(self, a: float) -> float:
+        return (1.0 - a) * self.theta_source + a * self.theta_target
+
+
+class EvolutionSpace:
+    """The D parameters of one robot, in the paper's order."""
+
+    def __init__(self, robot: str, parameters: Sequence[EvolutionParameter]):
+        self.robot = robot
+        self.parameters: tuple[EvolutionParameter, ...] = tuple(parameters)
+        names = [p.name for p in self.parameters]
+        if len(set(names)) != len(names):
+            raise ValueError("duplicate evolution parameter names")
+        seen: dict[tuple[str, str, str, int], str] = {}
+        for p in self.parameters:
+            for b in p.bindings:
+                for i in b.index:
+                    key = (b.kind, b.name, b.attr, i)
+                    if key in seen:
+                        raise ValueError(f"{b.describe()}[{i}] is bound by both {seen[key]} and {p.name}")
+                    seen[key] = p.name
+
+    # -- the public description -----------------------------------------------------------
+    @property
+    def dim(self) -> int:
+        return len(self.parameters)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def groups(self) -> dict[str, tuple[str, ...]]:
+        out: dict[str, list[str]] = {}
+        for p in self.parameters:
+            out.setdefault(p.group, []).append(p.name)
+        return {g: tuple(v) for g, v in out.items()}
+
+    def __getitem__(self, name: str) -> EvolutionParameter:
+        for p in self.parameters:
+            if p.name == name:
+                return p
+        raise KeyError(f"no evolution parameter {name!r}; valid: {', '.join(self.names)}")
+
+    def table(self) -> list[dict]:
+        """The evolution as data: one dict per parameter (what the explorer and docs show)."""
+        return [dict(index=i + 1, name=p.name, group=p.group, description=p.description,
+                     quantity=p.quantity, theta_source=p.theta_source, theta_target=p.theta_target,
+                     fields=[b.describe() for b in p.bindings]
+                     + [f"{s.model_field}({s.name}) on at α ≥ {s.threshold}" for s in p.switches])
+                for i, p in enumerate(self.parameters)]
+
+    def format_table(self) -> str:
+        rows = [f"{'#':>2}  {'name':<22} {'group':<13} {'quantity':<34} {'θ_S':>9} {'θ_T':>9}  fields"]
+        for r in self.table():
+            rows.append(f"{r['index']:>2}  {r['name']:<22} {r['group']:<13} {r['quantity']:<34} "
+                        f"{r['theta_source']:>9.4g} {r['theta_target']:>9.4g}  {len(r['fields'])}")
+        return "\n".join(rows)
+
+    # -- α ----------------------------------------------------------------------------------
+    def validate(self, alpha: Sequence[float] | np.ndarray | float | None) -> np.ndarray:
+        """α as a float64 vector of length D; a clear ValueError for anything else.
+
+        ``None`` means the source robot; a scalar ``a`` means the diagonal α = a·1.
+        """
+        if alpha is None:
+            return np.zeros(self.dim)
+        arr = np.asarray(alpha, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = np.full(self.dim, float(arr))
+        if arr.shape != (self.dim,):
+            raise ValueError(f"alpha for {self.robot} must have length {self.dim} "
+                             f"(one entry per evolution parameter), got shape {arr.shape}")
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"alpha[{i}] ({self.names[i]}) is {arr[i]}: must be finite")
+        bad = np.flatnonzero((arr < 0.0) | (arr > 1.0))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"alpha[{i}] ({self.names[i]}) = {arr[i]!r} is outside [0, 1]")
+        return arr
+
+    def apply_to_spec(self, spec: mujoco.MjSpec, alpha: np.ndarray) -> None:
+        """Write θ(α) into an MjSpec (the from-scratch path)."""
+        alpha = self.validate(alpha)
+        for a, p in zip(alpha, self.parameters, strict=True):
+            for b in p.bindings:
+                element = getattr(spec, b.kind)(b.name)
+                if element is None:
+                    raise KeyError(f"assembly spec has no {b.kind} {b.name!r}")
+                current = np.array(getattr(element, b.attr), dtype=np.float64).reshape(-1)
+                current[list(b.index)] = b.value(a)
+                if b.attr == "quat":
+                    current /= np.linalg.norm(current)
+                setattr(element, b.attr, current if current.size > 1 else float(current[0]))
+            for sw in p.switches:
+                setattr(getattr(spec, sw.kind)(sw.name), sw.attr, sw.value(a))
+
+
+class InPlaceEvolver:
+    """Writes θ(α) into one compiled model in place (vectorised: one fancy index per field).
+
+    The caller then recomputes what depends on those fields (``mj_setConst`` and the model
+    statistics): :func:`herd_core.assembly.model.settle`.
+    """
+
+    def __init__(self, space: EvolutionSpace, model: mujoco.MjModel):
+        self.space = space
+        self.model = model
+        groups: dict[str, tuple[list[int], list[int], list[float], list[float]]] = {}
+        for p_idx, p in enumerate(space.parameters):
+            for b in p.bindings:
+                _, obj = _KINDS[b.kind]
+                eid = mujoco.mj_name2id(model, obj, b.name)
+                if eid < 0:
+                    raise KeyError(f"model has no {b.kind} {b.name!r} bound by {p.name}")
+                arr = getattr(model, b.model_field)
+                width = arr.shape[1] if arr.ndim == 2 else 1
+                flat, params, src, tgt = groups.setdefault(b.model_field, ([], [], [], []))
+                for i, s, t in zip(b.index, b.source, b.target, strict=True):
+                    flat.append(eid * width + i)
+                    params.append(p_idx)
+                    src.append(s)
+                    tgt.append(t)
+        self._writes = [(name, np.array(f), np.array(p), np.array(s), np.array(t) - np.array(s))
+                        for name, (f, p, s, t) in groups.items()]
+        quat_rows = {int(f) // 4 for name, fl, *_ in self._writes if name == "body_quat" for f in fl}
+        self._quat_rows = np.array(sorted(quat_rows), dtype=int)
+        self._switches = []
+        for p_idx, p in enumerate(space.parameters):
+            for sw in p.switches:
+                eid = mujoco.mj_name2id(model, _KINDS[sw.kind][1], sw.name)
+                if eid < 0:
+                    raise KeyError(f"model has no {sw.kind} {sw.name!r} switched by {p.name}")
+                self._switches.append((getattr(model, sw.model_field), eid, p_idx, sw))
+
+    def apply(self, alpha: np.ndarray, *, validated: bool = False) -> None:
+        alpha = alpha if validated else self.space.validate(alpha)
+        m = self.model
+        for name, flat, params, src, span in self._writes:
+            arr = getattr(m, name)
+            arr.reshape(-1)[flat] = src + alpha[params] * span
+        for arr, eid, p_idx, sw in self._switches:
+            arr[eid] = sw.value(alpha[p_idx])
+        if self._quat_rows.size:
+            q = m.body_quat[self._quat_rows]
+            m.body_quat[self._quat_rows] = q / np.linalg.norm(q, axis=1, keepdims=True)
+

@@ -1,0 +1,21 @@
+"""The Hand Manipulation Suite tasks: observation, sparse reward, success, reset randomisation."""
+
+from __future__ import annotations
+
+from herd_core.tasks.base import FRAME_SKIP, HORIZON, SUCCESS_STEPS, Task, episode_success
+from herd_core.tasks.door import DoorTask
+from herd_core.tasks.hammer import HammerTask
+from herd_core.tasks.relocate import RelocateTask
+
+TASKS: dict[str, type[Task]] = {"door": DoorTask, "hammer": HammerTask, "relocate": RelocateTask}
+
+
+def make_task(name: str) -> Task:
+    """A fresh task object; unknown names raise a ValueError listing the valid ones."""
+    try:
+        return TASKS[name]()
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
+
+
+__all__ = ["FRAME_SKIP", "HORIZON", "SUCCESS_STEPS", "TASKS", "Task", "episode_success", "make_task"]

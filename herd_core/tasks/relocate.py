@@ -1,0 +1,55 @@
+"""Relocate: pick up the ball and carry it to the target (``AdroitHandRelocate-v1``)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from herd_core.tasks.base import StepResult, Task, sparse_reward
+
+TARGET_TOLERANCE = 0.1  # m between ball and target, as in gymnasium-robotics
+
+
+class RelocateTask(Task):
+    name = "relocate"
+    xml = "adroit_relocate.xml"
+    arm_joints = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz")
+    obs_dim = 39
+
+    def _bind(self, model: mujoco.MjModel) -> None:
+        self.obj_body = self._body("Object")
+        self.target_site = self._site("target")
+
+    def randomize(self, model, rng):
+        obj = model.body_pos[self.obj_body].copy()
+        target = model.site_pos[self.target_site].copy()
+        obj[0] = rng.uniform(-0.15, 0.15)
+        obj[1] = rng.uniform(-0.15, 0.3)
+        target[0] = rng.uniform(-0.2, 0.2)
+        target[1] = rng.uniform(-0.2, 0.2)
+        target[2] = rng.uniform(0.15, 0.35)
+        scene = {"obj_pos": obj, "target_pos": target}
+        self.set_scene(model, scene)
+        return scene
+
+    def set_scene(self, model, scene):
+        model.body_pos[self.obj_body] = scene["obj_pos"]
+        model.site_pos[self.target_site] = scene["target_pos"]
+
+    def observe(self, model, data, hand_q):
+        obj = data.xpos[self.obj_body]
+        palm = data.site_xpos[self.grasp_site]
+        target = data.site_xpos[self.target_site]
+        return np.concatenate([hand_q, palm - obj, palm - target, obj - target])
+
+    def evaluate(self, model, data):
+        obj = data.xpos[self.obj_body]
+        palm = data.site_xpos[self.grasp_site]
+        target = data.site_xpos[self.target_site]
+        dist = float(np.linalg.norm(obj - target))
+        success = dist < TARGET_TOLERANCE
+        dense = 0.1 * float(np.linalg.norm(palm - obj))
+        if obj[2] > 0.04:
+            dense += 1.0 - 0.5 * float(np.linalg.norm(palm - target)) - 0.5 * dist
+        dense += 10.0 * (dist < 0.1) + 20.0 * (dist < 0.05)
+        return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
