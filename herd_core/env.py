@@ -99,8 +99,9 @@ class HerdEnv(gym.Env):
     # -- gym API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        if seed is not None:
+        if seed is not None or self._np_random is None:
             self._np_random, _ = seeding.np_random(seed)
+        assert self._np_random is not None
         self.evolvable.reset_data(self.data)
         if options and "scene" in options:
             self._scene = {k: np.asarray(v, float) for k, v in options["scene"].items()}

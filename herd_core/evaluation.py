@@ -51,11 +51,10 @@ def evaluate(policy, task: str, robot: str, alpha=None, *, episodes: int = 100, 
     env = env or make_env(task, robot, alpha=alpha)
     if alpha is not None:
         env.set_alpha(alpha)
-    obs_dim = env.observation_space.shape[0]
-    if getattr(policy, "obs_dim", obs_dim) != obs_dim or \
-            getattr(policy, "act_dim", env.action_space.shape[0]) != env.action_space.shape[0]:
-        raise ValueError(f"policy maps {policy.obs_dim} → {policy.act_dim} but {task} needs "
-                         f"{obs_dim} → {env.action_space.shape[0]}")
+    obs_dim, act_dim = env.task.obs_dim, env.task.act_dim
+    if getattr(policy, "obs_dim", obs_dim) != obs_dim or getattr(policy, "act_dim", act_dim) != act_dim:
+        raise ValueError(f"policy maps {policy.obs_dim} → {policy.act_dim} observations to actions "
+                         f"but {task} needs {obs_dim} → {act_dim}")
     seeds = seed + np.arange(episodes)
     hits = np.zeros(episodes, dtype=int)
     rets = np.zeros(episodes)

@@ -46,6 +46,9 @@ class FieldBinding:
     index: tuple[int, ...]
     source: tuple[float, ...]
     target: tuple[float, ...]
+    # MjSpec value = model value + spec_offset. Only mesh geoms need it: the compiler moves a
+    # mesh geom's frame to the mesh's centre, a constant offset from the authored position.
+    spec_offset: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
@@ -196,7 +199,10 @@ class EvolutionSpace:
                 if element is None:
                     raise KeyError(f"assembly spec has no {b.kind} {b.name!r}")
                 current = np.array(getattr(element, b.attr), dtype=np.float64).reshape(-1)
-                current[list(b.index)] = b.value(a)
+                value = b.value(a)
+                if b.spec_offset is not None:
+                    value = value + np.asarray(b.spec_offset)
+                current[list(b.index)] = value
                 if b.attr == "quat":
                     current /= np.linalg.norm(current)
                 setattr(element, b.attr, current if current.size > 1 else float(current[0]))

@@ -45,8 +45,8 @@ KNUCKLE = {"th": "thbase", "ff": "ffknuckle", "mf": "mfknuckle", "rf": "rfknuckl
 # Robot arm position servos. kp is per joint (shoulder → wrist); kv is explicit actuator
 # damping, kept small against the armature so that the Euler integrator ADROIT uses stays stable.
 SERVO_GAINS = {
-    "sawyer": dict(kp=(1500, 1500, 800, 800, 200, 200, 100), kv=(60, 60, 30, 30, 8, 8, 4)),
-    "jaco": dict(kp=(600, 600, 400, 400, 150, 100, 100), kv=(30, 30, 20, 20, 6, 4, 4)),
+    "sawyer": dict(kp=(3000, 3000, 1500, 1500, 400, 400, 200), kv=(300, 300, 150, 150, 40, 40, 20)),
+    "jaco": dict(kp=(1000, 1000, 600, 600, 150, 100, 100), kv=(100, 100, 60, 60, 15, 10, 10)),
 }
 
 
@@ -253,13 +253,18 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         body = gm.body(int(gm.jnt_bodyid[jid])).name
         if body not in owner:
             raise AssertionError(f"gripper joint {joint} is not on a finger part")
-        rng = tuple(map(float, gm.jnt_range[jid]))
-        act, ctrlrange, sign = close.get(joint, (None, rng, 0.0))
-        servos.append(Servo(finger=owner[body], joint=joint, actuator=act, range=rng,
-                            ctrlrange=tuple(map(float, ctrlrange)),
+        lo, hi = map(float, gm.jnt_range[jid])
+        act, ctrlrange, sign = close.get(joint, (None, (lo, hi), 0.0))
+        servos.append(Servo(finger=owner[body], joint=joint, actuator=act, range=(lo, hi),
+                            ctrlrange=(float(ctrlrange[0]), float(ctrlrange[1])),
                             frozen=float(gm.qpos0[gm.jnt_qposadr[jid]]), close_sign=float(sign)))
 
     # -- collisions ------------------------------------------------------------------------------
+    # The mid-phase's per-body bounding-volume trees (bvh_aabb) are built by the compiler and
+    # are not refreshed by mj_setConst, so they would go stale as geoms grow in place. Without
+    # the mid-phase every pair that passes the broad-phase (whose bounds *are* refreshed) goes to
+    # the narrow-phase: the same contacts, with or without recompiling.
+    scene.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
     robot_bodies = tuple(arm_info.link_bodies) + tuple(b for p in part_bodies.values() for b in p)
     for hb in hand_bodies:
         for rb in robot_bodies:
@@ -291,6 +296,18 @@ def _drop_shared_assets(scene: mujoco.MjSpec, source: mujoco.MjSpec) -> None:
     for element in list(scene.meshes) + list(scene.materials) + list(scene.textures):
         if element.name in names:
             scene.delete(element)
+    # Default classes come along too; the scene's copies keep serving the scene under a new name
+    # (two classes of one name would make the exported MJCF unreadable).
+    for name in _default_names(source):
+        clash = scene.find_default(name)
+        if clash is not None and name != "main":
+            clash.name = f"{name}_scene"
+
+
+def _default_names(spec: mujoco.MjSpec) -> list[str]:
+    import re
+
+    return re.findall(r'<default\s+class="([^"]*)"', spec.to_xml())
 
 
 def _gripper_body(info, short: str) -> str:

@@ -72,8 +72,16 @@ def export_mjcf(task: str, robot: str, alpha, path: str | Path) -> Path:
     asm = build_assembly(task, robot)
     space = _space(task, robot)
     space.apply_to_spec(asm.spec, space.validate(alpha))
-    asm.spec.compile()  # resolves defaults and validates before writing
-    xml = asm.spec.to_xml()
+    spec = asm.spec
+    spec.compile()  # validates before writing
+    # Make every asset path absolute so the file stands alone.
+    base = Path(spec.modelfiledir)
+    for items, folder in ((spec.meshes, spec.meshdir), (spec.textures, spec.texturedir)):
+        for item in items:
+            if item.file and not Path(item.file).is_absolute():
+                item.file = str((base / folder / item.file).resolve())
+    spec.meshdir = spec.texturedir = ""
+    xml = spec.to_xml()
     path = Path(path)
     path.write_text(xml)
     return path

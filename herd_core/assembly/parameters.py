@@ -44,6 +44,9 @@ MESH_COLLISION_THRESHOLD = 0.5  # a part's mesh hulls collide once it has grown 
 
 EPS = 1e-3           # what "zero" means for a scale: 45 mm → 0.045 mm, well under 1 mm
 MASS_EPS = 1e-4      # "negligible mass" ratio; zero mass would make locked dofs singular
+# A frozen joint's range is [c - w, c + w]: MuJoCo's compiler rejects lo == hi, and 1e-9 rad
+# (or m) is far below anything the simulation resolves.
+FROZEN = 1e-9
 
 FINGERS = ("th", "ff", "mf", "rf", "lf")
 FINGER_GROUP = {"th": "thumb", "ff": "first finger", "mf": "middle finger",
@@ -91,6 +94,16 @@ class _Reader:
 
     def __init__(self, spec: mujoco.MjSpec):
         self.spec = spec
+        self.model = spec.copy().compile()
+
+    def geom_pos_scaled(self, geom: str, factor: float) -> FieldBinding:
+        """Scale a geom's offset in its body; mesh geoms carry the compiler's centring offset."""
+        pos = self.get("geom", geom, "pos")
+        if self.spec.geom(geom).type != mujoco.mjtGeom.mjGEOM_MESH:
+            return _scale("geom", geom, "pos", pos, factor)
+        centre = np.array(self.model.geom(geom).pos) - pos
+        return FieldBinding("geom", geom, "pos", (0, 1, 2), tuple(pos + centre),
+                            tuple(pos * factor + centre), spec_offset=tuple(-centre))
 
     def get(self, kind: str, name: str, attr: str) -> np.ndarray:
         element = getattr(self.spec, kind)(name)
@@ -122,7 +135,12 @@ def _to(kind: str, name: str, attr: str, src: np.ndarray, target: np.ndarray,
 
 
 def _freeze_range(kind: str, name: str, attr: str, src: np.ndarray, point: float) -> FieldBinding:
-    return FieldBinding(kind, name, attr, (0, 1), tuple(src), (point, point))
+    return FieldBinding(kind, name, attr, (0, 1), tuple(src), (point - FROZEN, point + FROZEN))
+
+
+def _open_range(kind: str, name: str, attr: str, point: float, target) -> FieldBinding:
+    return FieldBinding(kind, name, attr, (0, 1), (point - FROZEN, point + FROZEN),
+                        tuple(map(float, target)))
 
 
 def _is_visual(reader: _Reader, geom: str) -> bool:
@@ -154,7 +172,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
             for geom in r.body_geoms(body):
                 size = r.get("geom", geom, "size")
                 gtype = asm.spec.geom(geom).type
-                b.append(_scale("geom", geom, "pos", r.get("geom", geom, "pos"), EPS))
+                b.append(r.geom_pos_scaled(geom, EPS))
                 if gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
                     b.append(_scale("geom", geom, "size", size, EPS, index=(1,)))
             for site in r.body_sites(body):
@@ -178,11 +196,10 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
 
     servo_bindings: dict[str, list[FieldBinding]] = {}
     for servo in asm.gripper.servos:
-        bl = [FieldBinding("joint", servo.joint, "range", (0, 1), (servo.frozen, servo.frozen),
-                           tuple(servo.range))]
+        bl = [_open_range("joint", servo.joint, "range", servo.frozen, servo.range)]
         if servo.actuator:
-            bl.append(FieldBinding("actuator", servo.actuator, "ctrlrange", (0, 1),
-                                   (servo.frozen, servo.frozen), tuple(servo.ctrlrange)))
+            bl.append(_open_range("actuator", servo.actuator, "ctrlrange", servo.frozen,
+                                  servo.ctrlrange))
         servo_bindings.setdefault(servo.finger, []).extend(bl)
 
     for f, joints in JOINT_RANGE_PARAMS.items():
@@ -271,7 +288,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
          _scale("body", "forearm", "inertia", r.get("body", "forearm", "inertia"), MASS_EPS),
          _scale("body", "forearm", "ipos", r.get("body", "forearm", "ipos"), 0.0)]
     for geom in r.body_geoms("forearm"):
-        b.append(_scale("geom", geom, "pos", r.get("geom", geom, "pos"), 0.0))
+        b.append(r.geom_pos_scaled(geom, 0.0))
         if not _is_visual(r, geom):
             b.append(_scale("geom", geom, "size", r.get("geom", geom, "size"), EPS))
     add("arm_length", "arm", "forearm shrinks; the palm closes onto the robot flange",
@@ -282,8 +299,8 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
         b += joint_freeze(joint)
     for joint, act, home, rng in zip(asm.arm.joints, asm.arm.actuators, asm.home_q, asm.arm.ranges,
                                      strict=True):
-        b.append(FieldBinding("joint", joint, "range", (0, 1), (home, home), tuple(rng)))
-        b.append(FieldBinding("actuator", act, "ctrlrange", (0, 1), (home, home), tuple(rng)))
+        b.append(_open_range("joint", joint, "range", home, rng))
+        b.append(_open_range("actuator", act, "ctrlrange", home, rng))
     add("elbow_joint_range", "arm",
         "ADROIT arm joints freeze; the virtual confinement of the robot opens from its home "
         "posture to robosuite's joint ranges", "robot joint range, mean width (rad)", 0.0,

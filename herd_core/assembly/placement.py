@@ -206,9 +206,15 @@ def attach_adroit_to_robot(
     """
     hand = mujoco.MjSpec.from_file(str(gym_scene_path(task)))
     forearm = hand.body(FOREARM_BODY)
+    # attach carries along elements of the child spec that are not in the attached subtree
+    # (e.g. hammer's touch sensor S_nail on the nail): reduce the copy to the hand alone, which
+    # also deletes the sensors, pairs and excludes that refer to the other bodies.
+    for body in list(hand.worldbody.bodies):
+        if body.name != FOREARM_BODY:
+            hand.delete(body)
     meshes, materials = _hand_assets(forearm)
-    # attach copies every asset of the child spec, and the scene holds the same names: keep in
-    # the hand copy only what the hand uses, and drop those from the scene before re-adding them.
+    # attach also copies every asset of the child spec, and the scene holds the same names: keep
+    # in the hand copy only what the hand uses, and drop those from the scene before re-adding.
     textures = {t for mat in materials for t in hand.material(mat).textures} - {""}
     for kind, keep in ((hand.meshes, meshes), (hand.materials, materials), (hand.textures, textures)):
         for asset in list(kind):
@@ -385,7 +391,8 @@ class PlacementReport:
     home_pos_err: float
     home_rot_err: float
     home_margins: tuple[float, ...]
-    rest_contacts: int  # over all randomised scene states
+    rest_contacts: int  # robot-scene contacts, summed over all randomised scene states
+    rest_self_contacts: tuple[str, ...]  # robot-robot contact pairs at rest ("geom1/geom2")
     rest_clearance: float  # smallest robot-geom / scene-geom distance at rest (m, capped at 0.2)
     reach: tuple[ReachResult, ...]
 
@@ -415,7 +422,7 @@ class PlacementReport:
             f"{self.task:8s} {self.robot:6s} base={tuple(round(v, 3) for v in self.base_pose[0])} "
             f"yaw={math.degrees(self.base_pose[1]):.0f}deg  home err {self.home_pos_err:.1e} m "
             f"{self.home_rot_err:.1e} rad, margin {self.home_margin:.2f} rad, rest contacts "
-            f"{self.rest_contacts}, clearance {self.rest_clearance * 100:.1f} cm | reach "
+            f"{self.rest_contacts} (self {len(self.rest_self_contacts)}), clearance {self.rest_clearance * 100:.1f} cm | reach "
             f"{sum(r.pos_err <= REACH_TOL and r.rot_err <= REACH_TOL for r in self.reach)}"
             f"/{len(self.reach)} (worst {worst.pos_err if worst else 0:.1e} m), margin "
             f"{self.reach_margin:.2f} rad, postures touching the scene {self.reach_contacts}"
@@ -440,10 +447,21 @@ def _robot_geoms(model: mujoco.MjModel, info: ArmInfo) -> np.ndarray:
 
 
 def _robot_contacts(model: mujoco.MjModel, data: mujoco.MjData, robot_geoms: set[int]) -> int:
+    """Contacts between a robot geom and a non-robot geom (self-contacts are counted apart)."""
     return sum(
-        int(data.contact.geom1[i]) in robot_geoms or int(data.contact.geom2[i]) in robot_geoms
+        (int(data.contact.geom1[i]) in robot_geoms) != (int(data.contact.geom2[i]) in robot_geoms)
         for i in range(data.ncon)
     )
+
+
+def _self_contacts(model: mujoco.MjModel, data: mujoco.MjData, robot_geoms: set[int]) -> set[str]:
+    """Robot-robot contact pairs, as "geom1/geom2" names."""
+    out = set()
+    for i in range(data.ncon):
+        g1, g2 = int(data.contact.geom1[i]), int(data.contact.geom2[i])
+        if g1 in robot_geoms and g2 in robot_geoms:
+            out.add("/".join(sorted((model.geom(g1).name, model.geom(g2).name))))
+    return out
 
 
 def _collides(model: mujoco.MjModel, g1: int, g2: int) -> bool:
@@ -524,6 +542,7 @@ def evaluate_placement(
     home_rot_err = float(np.linalg.norm(quat_error(fquat, quat)))
 
     rest_contacts = 0
+    self_contacts: set[str] = set()
     clearance = math.inf
     for state in _scene_states(targets):
         _apply_state(model, defaults, state)
@@ -531,6 +550,7 @@ def evaluate_placement(
         d.qpos[qadr] = q_home
         mujoco.mj_forward(model, d)
         rest_contacts += _robot_contacts(model, d, robot_geoms)
+        self_contacts |= _self_contacts(model, d, robot_geoms)
         clearance = min(clearance, _clearance(model, d, info))
 
     grip = grip_site_in_flange(robot)
@@ -553,7 +573,8 @@ def evaluate_placement(
         home_qpos=tuple(map(float, q_home)),
         home_pos_err=home_pos_err, home_rot_err=home_rot_err,
         home_margins=tuple(map(float, info.joint_margin(q_home))),
-        rest_contacts=rest_contacts, rest_clearance=float(clearance),
+        rest_contacts=rest_contacts, rest_self_contacts=tuple(sorted(self_contacts)),
+        rest_clearance=float(clearance),
         reach=tuple(reach),
     )
 
@@ -561,6 +582,10 @@ def evaluate_placement(
 # --------------------------------------------------------------------------------------------
 # Search
 # --------------------------------------------------------------------------------------------
+
+# Home postures per base, shared by the tasks of one robot (the forearm pose is the same in all
+# three scenes). Created by the caller and passed in; the module keeps no state of its own.
+HomeCache = dict[tuple[Vec3, float], tuple[np.ndarray, float]]
 
 
 @dataclass(frozen=True)
@@ -571,6 +596,10 @@ class _Candidate:
     reach_margin: float
     reach_ok: bool
 
+    @property
+    def key(self) -> tuple[bool, float]:
+        return (not self.reach_ok, -min(self.home_margin, self.reach_margin))
+
 
 def _to_base(base: tuple[Sequence[float], float], pos: np.ndarray, quat: np.ndarray):
     inv = yaw_quat(-base[1])
@@ -578,16 +607,20 @@ def _to_base(base: tuple[Sequence[float], float], pos: np.ndarray, quat: np.ndar
 
 
 def _home_ik(arm_m: mujoco.MjModel, info: ArmInfo, base, e_pos, e_quat) -> tuple[np.ndarray, float]:
-    """Best home posture for a base (max joint margin among exact solutions); margin -inf if none."""
+    """Best home posture for a base (max joint margin among exact solutions); margin -inf if none.
+
+    Seeds: robosuite's init_qpos and the range centre, with a null-space pull toward init_qpos
+    (a familiar elbow-up posture) or toward the range centre.
+    """
     d = mujoco.MjData(arm_m)
     p, q = _to_base(base, e_pos, e_quat)
     rng = np.array(info.joint_ranges)
     centre = rng.mean(axis=1)
     init = np.array(info.init_qpos)
     best, best_margin = init, -math.inf
-    for seed, rest in ((init, init), (init, centre), (centre, init)):
+    for seed, rest in ((init, init), (init, centre)):
         sol, pe, re = solve_pose_ik(arm_m, d, info.joint_names, info.ee_body, p, q, seed,
-                                    pos_tol=1e-10, rot_tol=1e-10, max_iters=150,
+                                    pos_tol=1e-9, rot_tol=1e-9, max_iters=80,
                                     rest_q=rest, rest_gain=0.2)
         if pe > 1e-6 or re > 1e-6:
             continue
@@ -599,16 +632,17 @@ def _home_ik(arm_m: mujoco.MjModel, info: ArmInfo, base, e_pos, e_quat) -> tuple
 
 
 def _reach_ik(arm_m, info: ArmInfo, base, q_home, flange_targets) -> tuple[bool, float]:
+    """All flange targets reachable from home (IK seeded at home)? And the smallest joint margin."""
     d = mujoco.MjData(arm_m)
-    ok, margin = True, math.inf
+    margin = math.inf
     for e_pos, e_quat in flange_targets:
         p, q = _to_base(base, e_pos, e_quat)
         sol, pe, re = solve_pose_ik(arm_m, d, info.joint_names, info.ee_body, p, q, q_home,
-                                    pos_tol=1e-6, rot_tol=1e-6, max_iters=150)
-        if pe > REACH_TOL or re > REACH_TOL:
-            ok = False
+                                    pos_tol=1e-6, rot_tol=1e-6, max_iters=100)
         margin = min(margin, float(info.joint_margin(sol).min()))
-    return ok, margin
+        if pe > REACH_TOL or re > REACH_TOL:
+            return False, margin
+    return True, margin
 
 
 def _flange_targets(task: str, robot: str) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -622,75 +656,91 @@ def _flange_targets(task: str, robot: str) -> list[tuple[np.ndarray, np.ndarray]
 
 
 def _inside_table(pos: Sequence[float]) -> bool:
-    # The ADROIT table top is the box |x|, |y| <= 0.45, z in [-0.05, 0] (adroit_*.xml "table").
+    # The ADROIT table top is the box |x|, |y| <= 0.45, z in [-0.05, 0] (adroit_*.xml "table");
+    # keep the base out of its footprint (with 5 cm to spare) unless it stands above it.
     return abs(pos[0]) < 0.5 and abs(pos[1]) < 0.5 and pos[2] < 0.05
+
+
+def _faces(base: tuple[Sequence[float], float], centre: np.ndarray, tol: float) -> bool:
+    """Does the base's x axis point at ``centre`` (xy) within ``tol`` rad? Robots face their work."""
+    dx, dy = centre[0] - base[0][0], centre[1] - base[0][1]
+    diff = math.atan2(dy, dx) - base[1]
+    return abs(math.atan2(math.sin(diff), math.cos(diff))) <= tol
 
 
 def search_placement(
     task: str,
     robot: str,
     *,
-    xs: Sequence[float] = (-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6),
-    ys: Sequence[float] = (-1.4, -1.2, -1.0, -0.8, -0.6, -0.4, -0.2),
+    xs: Sequence[float] = (-0.8, -0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6, 0.8),
+    ys: Sequence[float] = (-1.4, -1.2, -1.0, -0.8, -0.6, -0.4, -0.2, 0.0),
     zs: Sequence[float] = (-0.6, -0.4, -0.2, 0.0),
     yaws_deg: Sequence[float] = (-135, -90, -45, 0, 45, 90, 135, 180),
-    n_check: int = 12,
+    facing_tol_deg: float = 60.0,
+    n_refine: int = 3,
+    n_check: int = 6,
+    home_cache: HomeCache | None = None,
     verbose: bool = False,
 ) -> tuple[tuple[Vec3, float], tuple[float, ...], PlacementReport]:
-    """Grid + IK search for (task, robot); returns (base_pose, home_qpos, report)."""
+    """Grid + IK search for (task, robot); returns (base_pose, home_qpos, report).
+
+    Bases inside the table footprint or not facing the workspace (yaw more than
+    ``facing_tol_deg`` off the direction to the workspace centre) are skipped. Candidates are
+    ranked by (all targets reached, min(home margin, reach margin)) on the bare arm; the best
+    ``n_refine`` are refined on a finer local grid, and the best ``n_check`` are polished and
+    evaluated in the combined scene, where rest contacts with the scene rule a candidate out.
+    """
     arm, info = arm_spec(robot)
     arm_m = arm.compile()
     fpos, fquat = gym_forearm_pose(task)
     e_pos, e_quat = flange_pose_for_forearm(robot, fpos, fquat)
     flange_targets = _flange_targets(task, robot)
+    centre = np.mean([e_pos] + [p for p, _ in flange_targets], axis=0)
+    cache: HomeCache = {} if home_cache is None else home_cache
+    tol = math.radians(facing_tol_deg)
 
-    def candidates(grid: Iterable[tuple[float, float, float, float]]) -> list[_Candidate]:
+    def rank(bases: Iterable[tuple[Vec3, float]]) -> list[_Candidate]:
         out = []
-        for x, y, z, yaw in grid:
-            base = ((float(x), float(y), float(z)), float(yaw))
-            if _inside_table(base[0]):
+        for base in bases:
+            if _inside_table(base[0]) or not _faces(base, centre, tol):
                 continue
-            q_home, margin = _home_ik(arm_m, info, base, e_pos, e_quat)
+            if base not in cache:
+                cache[base] = _home_ik(arm_m, info, base, e_pos, e_quat)
+            q_home, margin = cache[base]
             if margin == -math.inf:
                 continue
-            out.append(_Candidate(base, q_home, margin, math.nan, False))
-        out.sort(key=lambda c: -c.home_margin)
-        with_reach = []
-        for c in out[: 4 * n_check]:
-            ok, rmargin = _reach_ik(arm_m, info, c.base, c.q_home, flange_targets)
-            with_reach.append(_Candidate(c.base, c.q_home, c.home_margin, rmargin, ok))
-        with_reach.sort(key=lambda c: (not c.reach_ok, -min(c.home_margin, c.reach_margin)))
-        return with_reach
+            ok, reach_margin = _reach_ik(arm_m, info, base, q_home, flange_targets)
+            out.append(_Candidate(base, q_home, margin, reach_margin, ok))
+        return sorted(out, key=lambda c: c.key)
 
-    coarse = candidates(
-        (x, y, z, math.radians(a)) for x, y, z, a in itertools.product(xs, ys, zs, yaws_deg)
-    )
+    def grid(pxs, pys, pzs, pyaws) -> list[tuple[Vec3, float]]:
+        return [((round(float(x), 3), round(float(y), 3), round(float(z), 3)), float(a))
+                for x, y, z, a in itertools.product(pxs, pys, pzs, pyaws)]
+
+    coarse = rank(grid(xs, ys, zs, [math.radians(a) for a in yaws_deg]))
     if not coarse:
         raise RuntimeError(f"no base in the grid reaches the home pose for {task}/{robot}")
-    # Local refinement around the best few coarse candidates.
-    fine_grid = []
-    for c in coarse[:3]:
+    fine: list[tuple[Vec3, float]] = []
+    for c in coarse[:n_refine]:
         (x0, y0, z0), yaw0 = c.base
-        for dx, dy, dz, da in itertools.product((-0.1, 0, 0.1), (-0.1, 0, 0.1), (-0.1, 0, 0.1),
-                                                (-15, 0, 15)):
-            fine_grid.append((round(x0 + dx, 3), round(y0 + dy, 3), round(z0 + dz, 3),
-                              yaw0 + math.radians(da)))
-    ranked = candidates(dict.fromkeys(fine_grid)) + coarse
-    ranked.sort(key=lambda c: (not c.reach_ok, -min(c.home_margin, c.reach_margin)))
+        steps = (-0.1, 0.0, 0.1)
+        fine += grid([x0 + s for s in steps], [y0 + s for s in steps], [z0 + s for s in steps],
+                     [yaw0 + math.radians(a) for a in (-15.0, 0.0, 15.0)])
+    ranked = sorted({c.base: c for c in rank(dict.fromkeys(fine)) + coarse}.values(),
+                    key=lambda c: c.key)
 
     model, _ = build_check_model(task, robot, ranked[0].base)
-    best: tuple[float, float, PlacementReport] | None = None
+    best: tuple[tuple[bool, float, float], PlacementReport] | None = None
     for c in ranked[:n_check]:
         q = polish_home(model, info, task, c.base, c.q_home)
         rep = evaluate_placement(task, robot, c.base, q, model=model, info=info)
-        feasible = rep.rest_contacts == 0 and rep.reach_ok
-        key = (float(feasible), rep.score, rep.rest_clearance)
+        key = (rep.rest_contacts == 0 and rep.reach_ok, rep.score, rep.rest_clearance)
         if verbose:
-            print("  candidate", rep.summary())
-        if best is None or key > best[:2] + (best[2].rest_clearance,):
-            best = (key[0], key[1], rep)
+            print("  candidate", rep.summary(), flush=True)
+        if best is None or key > best[0]:
+            best = (key, rep)
     assert best is not None
-    rep = best[2]
+    rep = best[1]
     return rep.base_pose, rep.home_qpos, rep
 
 
@@ -709,13 +759,12 @@ def polish_home(
 def main() -> None:
     bases: dict[tuple[str, str], tuple[Vec3, float]] = {}
     homes: dict[tuple[str, str], tuple[float, ...]] = {}
-    reports = []
     for robot in ROBOTS:
+        cache: HomeCache = {}
         for task in TASKS:
-            base, home, rep = search_placement(task, robot)
+            base, home, rep = search_placement(task, robot, home_cache=cache)
             bases[(task, robot)] = base
             homes[(task, robot)] = home
-            reports.append(rep)
             print(rep.summary(), flush=True)
     print("\nBASE_POSE = {")
     for k, (p, yaw) in bases.items():

@@ -174,6 +174,16 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
     return tuple(float(x) for x in np.asarray(a).reshape(-1))
 
 
+def _vec3(a: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in np.asarray(a).reshape(3))
+    return (x, y, z)
+
+
+def _quat4(a: np.ndarray) -> tuple[float, float, float, float]:
+    w, x, y, z = (float(v) for v in np.asarray(a).reshape(4))
+    return (w, x, y, z)
+
+
 def _arm_info(robot: str, rs_model: Any, m: mujoco.MjModel) -> ArmInfo:
     joints = tuple(m.joint(j).name for j in range(m.njnt))
     dofs = m.jnt_dofadr
@@ -419,9 +429,9 @@ def _gripper_info(robot: str, rs_gripper: Any, rs_arm: Any, m: mujoco.MjModel) -
             name=m.geom(g).name,
             body=m.body(int(m.geom_bodyid[g])).name,
             type=_geom_type_name(m.geom_type[g]),
-            size=tuple(float(x) for x in m.geom_size[g]),  # type: ignore[arg-type]
-            pos=tuple(float(x) for x in m.geom_pos[g]),  # type: ignore[arg-type]
-            quat=tuple(float(x) for x in m.geom_quat[g]),  # type: ignore[arg-type]
+            size=_vec3(m.geom_size[g]),
+            pos=_vec3(m.geom_pos[g]),
+            quat=_quat4(m.geom_quat[g]),
             mesh=m.mesh(int(m.geom_dataid[g])).name if int(m.geom_type[g]) == mesh_type else "",
             group=int(m.geom_group[g]),
             contype=int(m.geom_contype[g]),
@@ -436,10 +446,10 @@ def _gripper_info(robot: str, rs_gripper: Any, rs_arm: Any, m: mujoco.MjModel) -
         robosuite_class=_ROBOSUITE_CLASSES[robot][1],
         root_body=rs_gripper.root_body,
         eef_body=m.body(eef).name,
-        eef_pos=tuple(float(x) for x in eef_pos),  # type: ignore[arg-type]
-        eef_quat=tuple(float(x) for x in eef_quat),  # type: ignore[arg-type]
-        mount_pos=tuple(float(x) for x in mount_pos),  # type: ignore[arg-type]
-        mount_quat=tuple(float(x) for x in mount_quat),  # type: ignore[arg-type]
+        eef_pos=_vec3(eef_pos),
+        eef_quat=_quat4(eef_quat),
+        mount_pos=_vec3(mount_pos),
+        mount_quat=_quat4(mount_quat),
         finger_bodies=tuple(m.body(int(m.jnt_bodyid[j])).name for j in act_joints),
         actuated_joints=tuple(m.joint(j).name for j in act_joints),
         actuated_ranges=_pairs(m.jnt_range[act_joints]),

@@ -1,0 +1,267 @@
+"""The run folder of one transfer: what was asked, what happened, and enough to continue.
+
+Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is pickled)::
+
+    RUN/
+      config.json          the resolved TransferConfig (every field, defaults included) plus
+                           {"format": "herd-run-v1", "alpha_dim": D}; written once
+      metrics.jsonl        one JSON object per loop step, appended (see below)
+      phases/NNNN.json     phase NNNN: alpha_start, l, target, J and the Jacobian returns (DEPS),
+                           check/skip outcome, and once finished alpha_end and its cost
+      phases/NNNN.npz      the policy that finished phase NNNN (GaussianMLPPolicy.save format)
+      checkpoint/state.json          the commit point: loop state, counters, RNG state,
+                                     metrics_bytes, and the names of the two files below
+      checkpoint/policy-SSSSSSS.npz  policy after step SSSSSSS
+      checkpoint/baseline-SSSSSSS.npz  value baseline (weights + Adam state, MLPBaseline.state_dict)
+      policy.npz, result.json        the final policy and outcome, once the run is finished
+
+A metrics record holds at least: ``step`` (0, 1, ...), ``kind`` (``check``: line 5 of
+Algorithm 1, ``jacobian``, ``train``: one NPG iteration, ``final_check``), ``phase``,
+``alpha`` (list), ``alpha_progress`` (‖α‖/‖1‖), ``alpha_mean``, ``success_rate`` (this step's
+deterministic evaluation, or null when it evaluated nothing), ``batch_success_rate``,
+``sim_episodes``, ``env_steps``, ``train_iters``, ``evaluations`` (cumulative counts) and
+``wall_time`` (seconds, cumulative over resumes). ``train`` records add the NPG statistics.
+
+Crash safety. Every file is written to a temporary name in the same folder, fsynced and
+``os.replace``-d into place, so a reader sees the old or the new version, never a torn one.
+A step appends its metrics line (fsynced), then writes the checkpoint files, and finally
+replaces ``state.json``, which records the byte length of metrics.jsonl it covers. Resuming
+truncates metrics.jsonl to that length: a line appended by a step that was killed before its
+commit is dropped and rewritten, identically, when the step runs again (the RNG state is part
+of the commit), so the file stays exactly what an uninterrupted run writes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from herd_core.policy import GaussianMLPPolicy
+
+FORMAT = "herd-run-v1"
+STATE_FORMAT = "herd-run-state-v1"
+
+
+# -- atomic files --------------------------------------------------------------------------------
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # some filesystems do not open folders; the rename is still atomic
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via temp file + fsync + os.replace (+ fsync of the folder)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> None:
+    # allow_nan=False: a NaN in a record is a bug upstream, better found here than by a reader
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
+
+
+def atomic_save_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def atomic_save_policy(path: str | Path, policy: GaussianMLPPolicy) -> None:
+    """``policy.save`` (the project's format), made durable: save to a temp name, fsync, rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial")
+    policy.save(tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def load_npz(path: str | Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def read_json(path: str | Path) -> Any:
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+# -- the run folder ---------------------------------------------------------------------------------
+class RunDir:
+    """One run folder. :meth:`create` starts a new one, :meth:`open` an existing one."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    # paths
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / "metrics.jsonl"
+
+    @property
+    def phases_dir(self) -> Path:
+        return self.path / "phases"
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.path / "checkpoint"
+
+    @property
+    def state_path(self) -> Path:
+        return self.checkpoint_dir / "state.json"
+
+    # lifecycle
+    @classmethod
+    def create(cls, path: str | Path, config: Mapping[str, Any]) -> RunDir:
+        """A new run folder holding ``config``; refuses a folder that already holds a run."""
+        run = cls(path)
+        if run.path.exists() and any(run.path.iterdir()):
+            raise FileExistsError(f"{run.path} is not empty; resume it or choose another folder")
+        run.path.mkdir(parents=True, exist_ok=True)
+        run.phases_dir.mkdir(exist_ok=True)
+        run.checkpoint_dir.mkdir(exist_ok=True)
+        atomic_write_json(run.config_path, {"format": FORMAT, **config})
+        run.metrics_path.touch()
+        return run
+
+    @classmethod
+    def open(cls, path: str | Path) -> RunDir:
+        run = cls(path)
+        if not run.config_path.is_file():
+            raise FileNotFoundError(f"{run.path} is not a herd run folder (no config.json)")
+        cfg = read_json(run.config_path)
+        if cfg.get("format") != FORMAT:
+            raise ValueError(f"{run.config_path}: not a herd run (format {cfg.get('format')!r})")
+        run.phases_dir.mkdir(exist_ok=True)
+        run.checkpoint_dir.mkdir(exist_ok=True)
+        run.metrics_path.touch()
+        return run
+
+    def config(self) -> dict[str, Any]:
+        cfg = dict(read_json(self.config_path))
+        cfg.pop("format", None)
+        return cfg
+
+    def check_matches(self, expected: Mapping[str, Any], keys: tuple[str, ...]) -> None:
+        """Raise ValueError naming every ``keys`` entry where this run differs from ``expected``."""
+        saved = self.config()
+        diff = [f"{k}: run has {saved.get(k)!r}, asked for {expected.get(k)!r}"
+                for k in keys if saved.get(k) != expected.get(k)]
+        if diff:
+            raise ValueError(f"{self.path} holds a different run; " + "; ".join(diff))
+
+    # metrics
+    def append_metric(self, record: Mapping[str, Any]) -> int:
+        """Append one JSON line, fsynced; returns the file's new length in bytes."""
+        line = json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n"
+        with open(self.metrics_path, "ab") as f:
+            f.write(line.encode())
+            f.flush()
+            os.fsync(f.fileno())
+            return f.tell()
+
+    def truncate_metrics(self, nbytes: int) -> None:
+        """Cut metrics.jsonl back to the ``nbytes`` a checkpoint covers (drops uncommitted lines)."""
+        size = self.metrics_path.stat().st_size
+        if size < nbytes:
+            raise ValueError(f"{self.metrics_path} has {size} bytes but the checkpoint covers "
+                             f"{nbytes}: the run folder was modified")
+        if size > nbytes:
+            with open(self.metrics_path, "r+b") as f:
+                f.truncate(nbytes)
+                f.flush()
+                os.fsync(f.fileno())
+
+    def metrics(self) -> list[dict[str, Any]]:
+        """Every complete record (a torn last line, from a kill mid-write, is skipped)."""
+        out = []
+        with open(self.metrics_path, "rb") as f:
+            for raw in f:
+                if not raw.endswith(b"\n"):
+                    break
+                out.append(json.loads(raw))
+        return out
+
+    # phases
+    def write_phase(self, index: int, record: Mapping[str, Any],
+                    policy: GaussianMLPPolicy | None = None) -> None:
+        atomic_write_json(self.phases_dir / f"{index:04d}.json", dict(record))
+        if policy is not None:
+            atomic_save_policy(self.phases_dir / f"{index:04d}.npz", policy)
+
+    def phases(self) -> list[dict[str, Any]]:
+        return [read_json(p) for p in sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].json"))]
+
+    # checkpoints
+    def save_checkpoint(self, step: int, state: Mapping[str, Any], policy: GaussianMLPPolicy,
+                        baseline_state: Mapping[str, np.ndarray]) -> None:
+        """Write policy and baseline, then commit ``state.json`` naming them; prune old files."""
+        pol_name, base_name = f"policy-{step:07d}.npz", f"baseline-{step:07d}.npz"
+        atomic_save_policy(self.checkpoint_dir / pol_name, policy)
+        atomic_save_npz(self.checkpoint_dir / base_name, baseline_state)
+        atomic_write_json(self.state_path, {"format": STATE_FORMAT, "policy": pol_name,
+                                            "baseline": base_name, **state})
+        for old in self.checkpoint_dir.glob("*.npz"):
+            if old.name not in (pol_name, base_name):
+                old.unlink(missing_ok=True)
+
+    def load_checkpoint(self) -> tuple[dict[str, Any], GaussianMLPPolicy,
+                                       dict[str, np.ndarray]] | None:
+        """(state, policy, baseline state) of the last commit, or None before the first one."""
+        if not self.state_path.is_file():
+            return None
+        state = read_json(self.state_path)
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{self.state_path}: not a herd checkpoint "
+                             f"(format {state.get('format')!r})")
+        policy = GaussianMLPPolicy.load(self.checkpoint_dir / state["policy"])
+        baseline = load_npz(self.checkpoint_dir / state["baseline"])
+        return state, policy, baseline
+
+    def write_result(self, result: Mapping[str, Any], policy: GaussianMLPPolicy) -> None:
+        atomic_save_policy(self.path / "policy.npz", policy)
+        atomic_write_json(self.path / "result.json", dict(result))
+
+
+def rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    """The Generator's bit-generator state as plain JSON (ints stay exact)."""
+    return json.loads(json.dumps(rng.bit_generator.state))
+
+
+def rng_from_state(state: Mapping[str, Any]) -> np.random.Generator:
+    name = state.get("bit_generator")
+    if name != "PCG64":
+        raise ValueError(f"unsupported bit generator {name!r} in checkpoint")
+    bg = np.random.PCG64()
+    bg.state = dict(state)
+    return np.random.Generator(bg)

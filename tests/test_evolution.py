@@ -1,0 +1,138 @@
+"""The evolution space: the paper's tables, α validation, in place == recompiled."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+import herd_core
+from herd_core.assembly.model import EvolvableModel, compile_model
+
+# Appendix A, table 3 (Sawyer + Rethink, D = 40) and table 4 (Jaco, D = 42), verbatim.
+_LENGTHS = [f"{f}_{s}_length" for f in ("th", "ff", "mf", "rf", "lf")
+            for s in ("proximal", "middle", "distal")]
+SAWYER_TABLE = _LENGTHS + [
+    "th_joint_4_range", "th_joint_3_range", "th_joint_2_range", "th_joint_1_range",
+    "th_joint_0_range", "ff_joint_3_range", "ff_joint_2_range", "ff_joint_1_range",
+    "ff_joint_0_range", "th_slide_joint", "ff_slide_joint", "th_shape", "ff_shape", "mf_shape",
+    "rf_shape", "lf_shape", "th_knuckle_position", "ff_knuckle_position", "mf_knuckle_position",
+    "rf_knuckle_position", "lf_knuckle_position", "palm_shape", "wrist_joints", "arm_length",
+    "elbow_joint_range"]
+JACO_TABLE = _LENGTHS + [
+    "th_joint_4_range", "th_joint_3_range", "th_joint_2_range", "th_joint_1_range",
+    "th_joint_0_range", "ff_joint_3_range", "ff_joint_2_range", "ff_joint_1_range",
+    "ff_joint_0_range", "rf_joint_3_range", "rf_joint_2_range", "rf_joint_1_range",
+    "rf_joint_0_range", "th_shape", "ff_shape", "mf_shape", "rf_shape", "lf_shape",
+    "th_knuckle_position", "ff_knuckle_position", "mf_knuckle_position", "rf_knuckle_position",
+    "lf_knuckle_position", "palm_shape", "wrist_joints", "arm_length", "elbow_joint_range"]
+
+
+@pytest.mark.parametrize(("robot", "table"), [("sawyer", SAWYER_TABLE), ("jaco", JACO_TABLE)])
+def test_space_is_the_papers_table(robot, table):
+    space = herd_core.evolution_space(robot)
+    assert space.robot == robot
+    assert space.dim == len(table) == (40 if robot == "sawyer" else 42)
+    assert space.names == tuple(table)
+    rows = space.table()
+    assert [r["name"] for r in rows] == table
+    for r in rows:
+        assert r["fields"], f"{r['name']} touches no model field"
+        assert r["group"] and r["description"] and r["quantity"]
+    assert set(space.groups) == {"thumb", "first finger", "middle finger", "ring finger",
+                                 "little finger", "palm", "wrist", "arm"}
+
+
+@pytest.mark.parametrize("robot", ["sawyer", "jaco"])
+def test_names_and_groups_do_not_depend_on_task(robot):
+    spaces = [herd_core.evolution_space(robot, task) for task in herd_core.TASKS]
+    assert len({s.names for s in spaces}) == 1
+    assert len({tuple(s.groups.items()) for s in spaces}) == 1
+
+
+@pytest.mark.parametrize(("alpha", "message"), [
+    (np.zeros(39), "length 40"),
+    (np.zeros((2, 40)), "length 40"),
+    (np.r_[np.zeros(5), np.nan, np.zeros(34)], r"alpha\[5\] \(ff_distal_length\) is nan"),
+    (np.r_[np.zeros(39), np.inf], r"alpha\[39\] \(elbow_joint_range\) is inf"),
+    (np.r_[np.zeros(3), -0.1, np.zeros(36)], r"alpha\[3\] \(ff_proximal_length\) = -0.1 is outside"),
+    (np.r_[np.zeros(24), 1.5, np.zeros(15)], r"alpha\[24\] \(th_slide_joint\) = 1.5 is outside"),
+])
+def test_bad_alpha_says_which_entry_and_why(alpha, message):
+    space = herd_core.evolution_space("sawyer")
+    with pytest.raises(ValueError, match=message):
+        space.validate(alpha)
+
+
+def test_unknown_names_list_the_valid_ones():
+    with pytest.raises(ValueError, match="valid robots: sawyer, jaco"):
+        herd_core.evolution_space("panda")
+    with pytest.raises(ValueError, match="valid tasks: door, hammer, relocate"):
+        herd_core.make_env("pen", "sawyer")
+    with pytest.raises(ValueError, match="valid robots"):
+        herd_core.compile_model("door", "ur5", None)
+
+
+def test_scalar_alpha_is_the_diagonal():
+    space = herd_core.evolution_space("jaco")
+    assert np.array_equal(space.validate(0.25), np.full(42, 0.25))
+
+
+def _model_fields(model: mujoco.MjModel) -> dict[str, np.ndarray]:
+    out = {}
+    for name in dir(model):
+        if name.startswith("_"):
+            continue
+        try:
+            value = getattr(model, name)
+        except Exception:  # noqa: BLE001 - some attributes are not arrays
+            continue
+        if isinstance(value, np.ndarray) and value.size:
+            out[name] = value
+    return out
+
+
+def _rollout(model: mujoco.MjModel, ctrl: np.ndarray, home: EvolvableModel) -> np.ndarray:
+    data = mujoco.MjData(model)
+    mujoco.mj_resetData(model, data)
+    data.qpos[home._home_adr] = home._home_q
+    out = np.empty((len(ctrl), model.nq))
+    for t, u in enumerate(ctrl):
+        data.ctrl[:] = u
+        mujoco.mj_step(model, data, nstep=5)
+        out[t] = data.qpos
+    return out
+
+
+@pytest.mark.parametrize("robot", ["sawyer", "jaco"])
+def test_in_place_equals_recompiled(robot):
+    """set_alpha (field writes + mj_setConst) gives the same model and trajectory as a compile."""
+    evolvable = EvolvableModel("door", robot)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        alpha = rng.uniform(0.0, 1.0, evolvable.space.dim)
+        evolvable.set_alpha(alpha)
+        fresh = compile_model("door", robot, alpha)
+        a, b = _model_fields(evolvable.model), _model_fields(fresh)
+        for name, value in a.items():
+            if name.startswith("bvh_"):
+                continue  # compile-time mid-phase trees; the assembly disables the mid-phase
+            other = b[name]
+            if value.dtype.kind == "f":
+                # mesh geom centres and dof_length go through the spec and back: ≤ 1 ulp-ish
+                assert np.allclose(value, other, rtol=0, atol=1e-12), name
+            else:
+                assert np.array_equal(value, other), name
+        lo, hi = evolvable.model.actuator_ctrlrange.T
+        ctrl = rng.uniform(lo, hi, size=(200, evolvable.model.nu))
+        assert np.array_equal(_rollout(evolvable.model, ctrl, evolvable),
+                              _rollout(fresh, ctrl, evolvable))
+
+
+def test_export_writes_loadable_mjcf(tmp_path):
+    alpha = np.full(40, 0.5)
+    path = herd_core.export_mjcf("door", "sawyer", alpha, tmp_path / "door_sawyer_half.xml")
+    model = mujoco.MjModel.from_xml_path(str(path))
+    reference = compile_model("door", "sawyer", alpha)
+    assert model.nbody == reference.nbody and model.njnt == reference.njnt
+    assert np.allclose(model.jnt_range, reference.jnt_range)
