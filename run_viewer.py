@@ -1,14 +1,16 @@
-"""Open a herd scene in the browser: ``python run_viewer.py --task door --robot sawyer``.
+"""Open the herd evolution explorer: ``python run_viewer.py [--task door --robot sawyer]``.
 
-Model source, in order:
+With no arguments: the door scene with the ADROIT → Sawyer evolution at α = 0, no download,
+no policy; the URL is printed (default http://127.0.0.1:8080). ``--policy FILE`` replays a
+herd .npz checkpoint or a DAPG pickle, ``--run DIR`` opens a transfer run folder, ``--xml
+PATH`` shows any MJCF file in the plain viewer instead. ``main(argv)`` is
+:func:`app.cli.view_main` (``herd view``).
+
+:func:`load_source` is the plain viewer's model choice, kept for scripts that use it:
 
 1. ``--xml PATH``: any MJCF file, stepped passively (``mj_step`` with zero controls).
-2. ``herd_core.make_env(task, robot)``: the herd environment, stepped with zero actions
-   through ``env.step`` (resetting when an episode ends).
-3. If herd_core has no ``make_env`` yet: gymnasium-robotics' own ADROIT scene for the
-   task, stepped passively. The line printed at start says which one is shown.
-
-``main(argv)`` is importable so that ``herd view`` can reuse it.
+2. ``herd_core.make_env(task, robot)``: the herd environment, stepped with zero actions.
+3. If herd_core has no ``make_env``: gymnasium-robotics' own ADROIT scene, passive.
 """
 
 from __future__ import annotations
@@ -16,13 +18,10 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
-
-from app.viewer import serve
 
 TASKS = ("door", "hammer", "relocate")
 ROBOTS = ("sawyer", "jaco")
@@ -41,16 +40,10 @@ class Source:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="run_viewer.py", description="Open a herd scene in the browser viewer.")
-    p.add_argument("--task", choices=TASKS, default="door")
-    p.add_argument("--robot", choices=ROBOTS, default="sawyer")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="interface to bind (0.0.0.0 exposes the viewer to the network)")
-    p.add_argument("--port", type=int, default=8080, help="0 lets the OS choose")
-    p.add_argument("--policy", type=Path, default=None,
-                   help="policy file to replay (stored; replay comes with the explorer)")
-    p.add_argument("--xml", type=Path, default=None, help="view this MJCF file instead")
-    return p
+    """The explorer's flags (``--task --robot --host --port --policy --xml`` and more)."""
+    from app.cli import build_view_parser
+
+    return build_view_parser("run_viewer.py")
 
 
 def _passive(model: mujoco.MjModel, label: str) -> Source:
@@ -96,19 +89,9 @@ def load_source(args: argparse.Namespace) -> Source:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.policy is not None:
-        print(f"policy {args.policy}: replay comes with the explorer")
-    source = load_source(args)
-    print(f"showing: {source.label}")
-    viewer = serve(source.model, source.data, host=args.host, port=args.port,
-                   step_fn=source.step_fn, reset_fn=source.reset_fn)
-    try:
-        viewer.wait()  # until Ctrl+C
-    finally:
-        viewer.stop()
-        source.close()
-    return 0
+    from app.cli import view_main
+
+    return view_main(argv, prog="run_viewer.py")
 
 
 if __name__ == "__main__":

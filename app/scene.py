@@ -13,6 +13,13 @@ Layout (why it looks like this: see shared/reference/viser-and-mujoco.md §1.3 a
   scaling a capsule mesh along its axis would squash the caps.
 * Planes become viser grids (MuJoCo draws them as infinite when their size is 0).
 
+* Optional, for robots built from many rigid meshes (robosuite arms: about 50 meshes on 8
+  moving links): mesh geoms named *rigid* by the caller (never scaled, their frame fixed in
+  their body) are merged per body into one vertex-coloured mesh, a one-instance batch posed
+  from the body's first such geom. That cuts the per-frame setter count roughly in half.
+* Optional vertex-clustering decimation (``SceneConfig.max_mesh_faces``), for recordings
+  that must stay small; the live explorer sends the full meshes.
+
 Per-instance colour follows MuJoCo's rule: ``geom_rgba``, unless the geom has a material
 and its rgba is still the default (0.5, 0.5, 0.5, 1), in which case ``mat_rgba``.
 Textures are not drawn (flat colours only). Height fields and SDF geoms are skipped.
@@ -64,13 +71,15 @@ class SceneConfig:
     sphere_subdivisions: int = 2
     cylinder_sections: int = 24
     show_planes: bool = True
+    # Decimate every mesh (asset or merged body) above this many faces; None keeps them all.
+    max_mesh_faces: int | None = None
 
 
 @dataclass(frozen=True)
 class GeomNode:
     """Where a geom is drawn: a batched handle and its instance index, or a grid (index None)."""
 
-    handle: viser.BatchedMeshHandle | viser.GridHandle
+    handle: viser.BatchedMeshHandle | viser.BatchedGlbHandle | viser.GridHandle
     index: int | None
 
 
@@ -79,7 +88,7 @@ class _Batch:
     """One batched-mesh handle; its instances are rows ``start:stop`` of the scene arrays."""
 
     name: str
-    handle: viser.BatchedMeshHandle
+    handle: viser.BatchedMeshHandle | viser.BatchedGlbHandle
     start: int
     stop: int
     static: bool
@@ -110,6 +119,61 @@ class _BatchSpec:
     lod: Literal["auto", "off"]
     flat_shading: bool
     instances: list[_Instance] = field(default_factory=list)
+    # Per-vertex uint8 rgba of a merged rigid body (one instance); None: per-instance colour.
+    vertex_colors: np.ndarray | None = None
+    members: tuple[int, ...] = ()  # the geoms merged into it
+
+
+def decimate_mesh(vertices: np.ndarray, faces: np.ndarray, max_faces: int,
+                  colors: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Vertex-clustering decimation down to at most ``max_faces`` faces (pure numpy).
+
+    Vertices are snapped to a grid, each cell becomes its mean vertex, collapsed and duplicate
+    faces are dropped; the coarsest grid is searched that still keeps ``max_faces`` or fewer.
+    Crude next to quadric decimation, but dependency-free and good enough for meshes that
+    are a few centimetres on screen. ``colors`` (one row per vertex) follow their cells.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) <= max_faces or len(v) == 0:
+        return v, f, colors
+    lo = v.min(axis=0)
+    extent = float(np.max(v.max(axis=0) - lo)) or 1.0
+
+    def cluster(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        cells = np.minimum(np.floor((v - lo) * (n / extent)).astype(np.int64), n)
+        # One int64 key per cell (1-D unique is far faster than unique over rows).
+        keys = cells[:, 0] + (n + 1) * (cells[:, 1] + (n + 1) * cells[:, 2])
+        _, inv = np.unique(keys, return_inverse=True)
+        inv = inv.reshape(-1)
+        counts = np.bincount(inv).astype(np.float64)
+        nv = np.stack([np.bincount(inv, weights=v[:, k]) for k in range(3)], axis=1)
+        nv /= counts[:, None]
+        ff = inv[f]
+        keep = (ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])
+        ff = ff[keep]
+        srt = np.sort(ff, axis=1)
+        nvert = int(len(counts))
+        _, first = np.unique(srt[:, 0] + nvert * (srt[:, 1] + nvert * srt[:, 2]),
+                             return_index=True)
+        ff = ff[np.sort(first)]
+        nc = None
+        if colors is not None:
+            nc = np.zeros((len(nv), colors.shape[1]), dtype=colors.dtype)
+            nc[inv] = colors  # any member's colour: neighbours in a cell share a part
+        return nv, ff, nc
+
+    best = cluster(2)
+    lo_n, hi_n = 2, 1024  # 1024^3 cells x face keys stay inside int64 for < 2M vertices
+    while lo_n <= hi_n:  # finest grid that fits the budget (face count grows with n)
+        n = (lo_n + hi_n) // 2
+        out = cluster(n)
+        if len(out[1]) <= max_faces:
+            best, lo_n = out, n + 1
+        else:
+            hi_n = n - 1
+    return best
 
 
 # --------------------------------------------------------------------------------------
@@ -202,9 +266,17 @@ class MujocoScene:
         server: viser.ViserServer,
         model: mujoco.MjModel,
         config: SceneConfig | None = None,
+        *,
+        exclude: frozenset[int] | set[int] = frozenset(),
+        rigid_meshes: frozenset[int] | set[int] = frozenset(),
     ) -> None:
+        """``exclude``: geom ids that get no node (e.g. collision stand-ins of visual meshes).
+        ``rigid_meshes``: mesh geom ids that never scale and whose pose in their body never
+        changes; those sharing a body are merged into one node (see the module docstring)."""
         self.server = server
         self.config = config or SceneConfig()
+        self._exclude = frozenset(int(g) for g in exclude)
+        self._rigid = frozenset(int(g) for g in rigid_meshes)
         self._model = model
         # Private data for the poses of static geoms; never the simulation's MjData.
         self._kin = mujoco.MjData(model)
@@ -228,7 +300,8 @@ class MujocoScene:
         return np.array(sorted(self._nodes), dtype=np.int64)
 
     @property
-    def handles(self) -> list[viser.BatchedMeshHandle | viser.GridHandle]:
+    def handles(self) -> list[viser.BatchedMeshHandle | viser.BatchedGlbHandle
+                             | viser.GridHandle]:
         """Every scene handle this scene owns (batches, then planes)."""
         return [b.handle for b in self._batches] + [p.handle for p in self._planes]
 
@@ -341,8 +414,9 @@ class MujocoScene:
             specs[key].instances.append(inst)
 
         static_geoms: list[int] = []
+        rigid_by_body: dict[int, list[int]] = {}
         for g in range(model.ngeom):
-            if int(model.geom_group[g]) not in cfg.visible_groups:
+            if int(model.geom_group[g]) not in cfg.visible_groups or g in self._exclude:
                 continue
             rgba = geom_rgba(model, g)
             if rgba[3] <= 0.0:
@@ -351,6 +425,9 @@ class MujocoScene:
             static = bool(static_body[model.geom_bodyid[g]])
             if static:
                 static_geoms.append(g)
+            if t == _MESH and g in self._rigid and rgba[3] >= 1.0:
+                rigid_by_body.setdefault(int(model.geom_bodyid[g]), []).append(g)
+                continue
             if t == _PLANE:
                 if cfg.show_planes:
                     self._add_plane(model, g, rgba, static)
@@ -375,6 +452,9 @@ class MujocoScene:
                     lod="auto" if nf > 1000 else "off")
             else:
                 self.skipped.append(g)
+        for body, geoms in rigid_by_body.items():
+            spec = self._merged_spec(model, body, geoms, bool(static_body[body]))
+            specs[(spec.label, spec.static)] = spec
         self._static_geoms = np.array(static_geoms, dtype=np.int64)
 
         # Moving batches first, so the per-frame pose math is one slice [0:n_moving].
@@ -390,32 +470,81 @@ class MujocoScene:
         for spec in ordered:
             stop = start + len(spec.instances)
             geoms = self._inst_geom[start:stop]
-            rgba = np.array([geom_rgba(model, g) for g in geoms])
-            colors = np.round(np.clip(rgba[:, :3], 0.0, 1.0) * 255.0).astype(np.uint8)
-            opacities = rgba[:, 3] if np.any(rgba[:, 3] < 1.0) else None
             name = f"{cfg.root}/{'static' if spec.static else 'moving'}/{spec.label}"
             scales = self._scales[start:stop]
             shown = bool(np.any(scales > 0.0))
-            handle = self.server.scene.add_batched_meshes_simple(
-                name,
-                vertices=np.asarray(spec.vertices, dtype=np.float32),
-                faces=np.asarray(spec.faces, dtype=np.uint32),
-                batched_wxyzs=quat[start:stop],
-                batched_positions=pos[start:stop],
-                batched_scales=scales,
-                batched_colors=colors,
-                batched_opacities=opacities,
-                lod=spec.lod,
-                flat_shading=spec.flat_shading,
-                visible=shown,
-            )
+            vertices, faces, vcolors = spec.vertices, spec.faces, spec.vertex_colors
+            if cfg.max_mesh_faces is not None and len(faces) > cfg.max_mesh_faces:
+                vertices, faces, vcolors = decimate_mesh(vertices, faces, cfg.max_mesh_faces,
+                                                         vcolors)
+            handle: viser.BatchedMeshHandle | viser.BatchedGlbHandle
+            if vcolors is not None:
+                mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=vcolors,
+                                       process=False)
+                handle = self.server.scene.add_batched_meshes_trimesh(
+                    name, mesh, batched_wxyzs=quat[start:stop],
+                    batched_positions=pos[start:stop], batched_scales=scales,
+                    lod=spec.lod, visible=shown)
+            else:
+                rgba = np.array([geom_rgba(model, g) for g in geoms])
+                colors = np.round(np.clip(rgba[:, :3], 0.0, 1.0) * 255.0).astype(np.uint8)
+                opacities = rgba[:, 3] if np.any(rgba[:, 3] < 1.0) else None
+                handle = self.server.scene.add_batched_meshes_simple(
+                    name,
+                    vertices=np.asarray(vertices, dtype=np.float32),
+                    faces=np.asarray(faces, dtype=np.uint32),
+                    batched_wxyzs=quat[start:stop],
+                    batched_positions=pos[start:stop],
+                    batched_scales=scales,
+                    batched_colors=colors,
+                    batched_opacities=opacities,
+                    lod=spec.lod,
+                    flat_shading=spec.flat_shading,
+                    visible=shown,
+                )
             self._batches.append(_Batch(name, handle, start, stop, spec.static, shown))
             for k, (g, role) in enumerate(zip(geoms, self._inst_role[start:stop], strict=True)):
                 if role == _ROLE_MAIN:
                     self._nodes[int(g)] = GeomNode(handle, k)
+            for g in spec.members:  # merged geoms all live in the body's single instance
+                self._nodes[int(g)] = GeomNode(handle, 0)
             start = stop
         self._moving_batches = [b for b in self._batches if not b.static]
         self._moving_planes = [p for p in self._planes if not p.static]
+
+    def _merged_spec(self, model: mujoco.MjModel, body: int, geoms: list[int],
+                     static: bool) -> _BatchSpec:
+        """One vertex-coloured mesh of a body's rigid mesh geoms, in its first geom's frame.
+
+        The instance is posed like that first geom, so the per-frame pose math stays the
+        geom-based one; every other geom's vertices are baked relative to it.
+        """
+        g0 = geoms[0]
+        r0 = np.zeros(9)
+        mujoco.mju_quat2Mat(r0, model.geom_quat[g0])
+        r0 = r0.reshape(3, 3)
+        p0 = np.asarray(model.geom_pos[g0], dtype=np.float64)
+        verts, faces, colors = [], [], []
+        offset = 0
+        for g in geoms:
+            mid = int(model.geom_dataid[g])
+            v0, nv = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
+            f0, nf = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
+            rg = np.zeros(9)
+            mujoco.mju_quat2Mat(rg, model.geom_quat[g])
+            rg = rg.reshape(3, 3)
+            v_body = model.mesh_vert[v0:v0 + nv].astype(np.float64) @ rg.T + model.geom_pos[g]
+            verts.append((v_body - p0) @ r0)  # body frame -> first geom's frame
+            faces.append(model.mesh_face[f0:f0 + nf].astype(np.int64) + offset)
+            rgba = np.round(np.clip(geom_rgba(model, g), 0.0, 1.0) * 255.0).astype(np.uint8)
+            colors.append(np.tile(rgba, (nv, 1)))
+            offset += nv
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or str(body)
+        nface = sum(len(f) for f in faces)
+        return _BatchSpec(f"body_{name}", static, np.vstack(verts), np.vstack(faces),
+                          "auto" if nface > 1000 else "off", False,
+                          instances=[_Instance(g0, _ROLE_MAIN)],
+                          vertex_colors=np.vstack(colors), members=tuple(geoms))
 
     def _add_plane(self, model: mujoco.MjModel, g: int, rgba: np.ndarray, static: bool) -> None:
         sx, sy, spacing = (float(v) for v in model.geom_size[g])

@@ -75,8 +75,12 @@ class Viewer:
         reset_fn: ResetFn | None = None,
         config: ViewerConfig | None = None,
         scene_config: SceneConfig | None = None,
+        scene: MujocoScene | None = None,
         owns_server: bool = False,
     ) -> None:
+        """``scene``: an already built scene of ``model`` on ``server`` (the explorer builds
+        its own, with collision stand-ins excluded and rigid meshes merged); by default the
+        viewer builds one from ``scene_config``."""
         self.model = model
         self.data = data
         self.server = server
@@ -107,7 +111,7 @@ class Viewer:
         self._realtime = 0.0
 
         mujoco.mj_forward(model, data)
-        self.scene = MujocoScene(server, model, scene_config)
+        self.scene = scene if scene is not None else MujocoScene(server, model, scene_config)
         if self.config.set_camera:
             self._aim_camera()
         self._build_gui()

@@ -144,7 +144,12 @@ class EndEffectorController:
         mujoco.mj_jacBody(self.model, data, self._jacp, self._jacr, b)
         jac = np.vstack([self._jacp[:, self.arm_dofs], self._jacr[:, self.arm_dofs]])
         jjt = jac @ jac.T + (self.damping ** 2) * np.eye(6)
-        dq = jac.T @ np.linalg.solve(jjt, err)
+        # MuJoCo's dense Cholesky: a LAPACK call for a 6x6 system costs milliseconds here when
+        # OpenBLAS threads contend with the simulation, this costs microseconds.
+        mujoco.mju_cholFactor(jjt, 0.0)
+        y = np.empty(6)
+        mujoco.mju_cholSolve(y, jjt, err)
+        dq = jac.T @ y
         norm = np.linalg.norm(dq)
         if norm > self.max_step:
             dq *= self.max_step / norm

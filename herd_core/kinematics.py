@@ -155,7 +155,9 @@ def solve_pose_ik(
         blocked = ((q <= lo + 1e-12) & (dq < 0)) | ((q >= hi - 1e-12) & (dq > 0))
         return ~blocked
 
-    def constrained_step(q: np.ndarray, J: np.ndarray, err: np.ndarray, lam: float) -> np.ndarray:
+    def constrained_step(
+        q: np.ndarray, J: np.ndarray, err: np.ndarray, lam: float, pull: float
+    ) -> np.ndarray:
         Jw = J * w[: len(err), None]
         ew = err * w[: len(err)]
         free = np.ones(n, dtype=bool)
@@ -164,10 +166,10 @@ def solve_pose_ik(
             dq = np.zeros(n)
             if free.any():
                 dq[free] = dls_step(Jw[:, free], ew, lam)
-            if rest_q is not None and rest_gain > 0.0 and free.any():
+            if rest_q is not None and pull > 0.0 and free.any():
                 Jf = Jw[:, free]
                 null = np.eye(int(free.sum())) - np.linalg.pinv(Jf) @ Jf
-                dq[free] += null @ (rest_gain * (np.asarray(rest_q, float)[free] - q[free]))
+                dq[free] += null @ (pull * (np.asarray(rest_q, float)[free] - q[free]))
             still = free & free_columns(q, dq)
             if np.array_equal(still, free):
                 break
@@ -180,18 +182,22 @@ def solve_pose_ik(
     q = np.clip(np.asarray(q0, dtype=float).copy(), lo, hi)
     err, J = evaluate(q)
     lam = damping
+    pull = rest_gain
     for _ in range(max_iters):
         if converged(err):
             break
-        dq = constrained_step(q, J, err, lam)
+        dq = constrained_step(q, J, err, lam, pull)
         q_new = np.clip(q + dq, lo, hi)
         err_new, J_new = evaluate(q_new)
         if cost(err_new) < cost(err):
             q, err, J = q_new, err_new, J_new
             lam = max(lam * 0.5, 1e-6)
+            pull = min(pull * 2.0, rest_gain)
         else:
+            # Damp harder, and weaken the null-space pull: its second-order effect on the task
+            # error is what blocks progress close to the solution.
             lam = min(lam * 4.0, 1e3)
-            err, J = evaluate(q)  # restore the Jacobian at q
+            pull *= 0.25
 
     # Gauss-Newton polish: least squares on the joints that are free to move.
     for _ in range(polish_iters):

@@ -16,11 +16,13 @@ Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is
       policy.npz, result.json        the final policy and outcome, once the run is finished
 
 A metrics record holds at least: ``step`` (0, 1, ...), ``kind`` (``check``: line 5 of
-Algorithm 1, ``jacobian``, ``train``: one NPG iteration, ``final_check``), ``phase``,
-``alpha`` (list), ``alpha_progress`` (‖α‖/‖1‖), ``alpha_mean``, ``success_rate`` (this step's
-deterministic evaluation, or null when it evaluated nothing), ``batch_success_rate``,
-``sim_episodes``, ``env_steps``, ``train_iters``, ``evaluations`` (cumulative counts) and
-``wall_time`` (seconds, cumulative over resumes). ``train`` records add the NPG statistics.
+Algorithm 1, ``jacobian``, ``train``: one NPG iteration, ``final_check``: the first evaluation
+on F(1), ``final_train``: an NPG iteration on F(1)), ``phase``, ``e`` (iteration in the phase),
+``alpha`` (list, α when the step began), ``alpha_progress`` (‖α‖/‖1‖), ``alpha_mean``,
+``success_rate`` (this step's deterministic evaluation, or null when it evaluated nothing),
+``batch_success_rate``, ``sim_episodes``, ``env_steps``, ``train_iters``, ``evaluations``
+(cumulative counts) and ``wall_time`` (seconds, cumulative over resumes). ``train`` records
+add the NPG statistics and the iteration's ``sample_time`` / ``update_time``.
 
 Crash safety. Every file is written to a temporary name in the same folder, fsynced and
 ``os.replace``-d into place, so a reader sees the old or the new version, never a torn one.
@@ -165,6 +167,11 @@ class RunDir:
         run.phases_dir.mkdir(exist_ok=True)
         run.checkpoint_dir.mkdir(exist_ok=True)
         run.metrics_path.touch()
+        # temp files of writes a kill interrupted; the files they were replacing are intact
+        for folder in (run.path, run.phases_dir, run.checkpoint_dir):
+            for pattern in (".*.tmp", ".*.partial", ".*.partial.tmp"):
+                for junk in folder.glob(pattern):
+                    junk.unlink(missing_ok=True)
         return run
 
     def config(self) -> dict[str, Any]:

@@ -189,9 +189,10 @@ def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
             mean = policy_mean_rowwise(policy, np.stack([obs[j] for j in active]))
             for row, j in enumerate(active):
                 a = mean[row]
-                if rngs[j] is not None:
+                rng = rngs[j]
+                if rng is not None:
                     # same formula as GaussianMLPPolicy.act: mean + std * N(0, 1)
-                    a = a + std * rngs[j].standard_normal(a.shape)
+                    a = a + std * rng.standard_normal(a.shape)
                 o2, _, term, trunc, info = group[j].step(a)
                 r = rec[j]
                 r["obs"].append(obs[j])
@@ -314,6 +315,7 @@ class Sampler:
         self._actors: list = []
         self._envs: list = []
         self._broken: str | None = None
+        self._ray_owned = False
         self._closed = False
         if self.workers == 0:
             self._envs = _make_envs(task, robot, self.envs_per_worker, self.seed)
@@ -351,7 +353,9 @@ class Sampler:
         except ImportError as e:
             raise ImportError("backend='ray' needs Ray: pip install ray") from e
         if not ray.is_initialized():
+            # ours to stop at close(); a cluster the caller connected to is left alone
             ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
+            self._ray_owned = True
         actor_cls = ray.remote(num_cpus=1)(_RayWorker)
         self._actors = [actor_cls.remote(self.task, self.robot, self.envs_per_worker,
                                          self.seed + 1000 * (k + 1))
@@ -370,6 +374,8 @@ class Sampler:
             for a in self._actors:
                 ray.kill(a)
             self._actors.clear()
+            if self._ray_owned:
+                ray.shutdown()
         for env in self._envs:
             env.close()
         self._envs.clear()
@@ -417,7 +423,14 @@ class Sampler:
             subs = [_Request(policy=req.policy, alphas=req.alphas[a:b], seeds=req.seeds[a:b],
                              noise_seeds=req.noise_seeds[a:b], deterministic=req.deterministic,
                              reward=req.reward, horizon=req.horizon) for a, b in chunks]
-            parts = self._run_ray(subs) if self._actors else self._run_processes(subs)
+            try:
+                parts = self._run_ray(subs) if self._actors else self._run_processes(subs)
+            except SamplerError:
+                raise
+            except BaseException as e:
+                # e.g. Ctrl-C while workers still owe answers: the pipes are out of step now
+                self._broken = f"interrupted by {type(e).__name__}"
+                raise
             paths = [p for part in parts for p in part]
         steps = sum(p.length for p in paths)
         self.episodes += n

@@ -214,9 +214,16 @@ class TransferResult:
 
 
 class SamplerLike(Protocol):
-    obs_dim: int
-    act_dim: int
-    alpha_dim: int
+    """What the loop needs from a sampler (:class:`herd_core.sampler.Sampler`, or a fake)."""
+
+    @property
+    def obs_dim(self) -> int: ...
+
+    @property
+    def act_dim(self) -> int: ...
+
+    @property
+    def alpha_dim(self) -> int: ...
 
     def sample(self, policy: GaussianMLPPolicy, alphas: np.ndarray, seeds: np.ndarray,
                deterministic: bool = False, reward: str = "sparse", *,
@@ -345,11 +352,14 @@ class _Loop:
                 "batch_success_rate": None}
 
     # phases --------------------------------------------------------------------------------
-    def open_phase(self, target: np.ndarray, **info: Any) -> None:
+    def open_phase(self, target: np.ndarray, counts: dict | None = None, **info: Any) -> None:
+        """Start training towards ``target``; ``counts``: the counters when the phase began
+        (before its check and Jacobian), so that the phase's cost includes them."""
         s = self.s
         s["target"] = target
         s["e"] = 0
-        s["phase_start_counts"] = {k: s[k] for k in ("sim_episodes", "env_steps", "train_iters")}
+        s["phase_start_counts"] = counts or {k: s[k] for k in ("sim_episodes", "env_steps",
+                                                                "train_iters")}
         s["phase_record"] = {"phase": s["phase"], "method": self.cfg.method,
                              "alpha_start": s["alpha"].tolist(), "l": s["l"].tolist(),
                              "target": target.tolist(), "status": "training", **info}
@@ -363,7 +373,7 @@ class _Loop:
         start = s["phase_start_counts"] or {k: s[k] for k in ("sim_episodes", "env_steps",
                                                               "train_iters")}
         rec.update(info)
-        rec.update(status="done", alpha_end=s["target"].tolist(), train_iters_used=s["e"],
+        rec.update(status="done", alpha_end=s["target"].tolist(),
                    **{f"{k}_used": s[k] - start[k] for k in ("sim_episodes", "env_steps",
                                                              "train_iters")})
         if self.run is not None:
@@ -391,11 +401,12 @@ class _Loop:
         if np.array_equal(target, alpha):
             s["stage"] = "jacobian"      # l cannot move α any more (see module docstring)
             return
+        counts = {k: s[k] for k in ("sim_episodes", "env_steps", "train_iters")}
         rate = self.evaluate(target)     # line 5
         record = self.base_record("check") | {"success_rate": rate, "threshold": cfg.q,
                                               "check_target": target.tolist()}
         if rate >= cfg.q:
-            s["phase_start_counts"] = None
+            s["phase_start_counts"] = counts
             s["phase_record"] = {"phase": s["phase"], "method": cfg.method,
                                  "alpha_start": alpha.tolist(), "l": s["l"].tolist(),
                                  "target": target.tolist(), "skipped": True,
@@ -405,13 +416,17 @@ class _Loop:
         else:
             s["stage"] = "jacobian"
             s["check_success_rate"] = rate
+            s["check_counts"] = counts
         self.commit(record)
 
     def step_jacobian(self) -> None:
         cfg, s = self.cfg, self.s
         alpha = s["alpha"]
+        counts = s.pop("check_counts", None) or {k: s[k] for k in ("sim_episodes", "env_steps",
+                                                                   "train_iters")}
         deltas = sample_sphere(self.rng, cfg.n_perturbations, self.D, cfg.xi)
-        robots, used = perturbed_alphas(alpha, deltas, cfg.perturbation_mode)
+        mode = "clip" if cfg.perturbation_mode == "clip" else "flip"
+        robots, used = perturbed_alphas(alpha, deltas, mode)
         robots = np.vstack([alpha[None], robots])        # δ₀ = 0 first
         k = cfg.jacobian_episodes
         if cfg.jacobian_common_seeds:
@@ -423,7 +438,7 @@ class _Loop:
         J = estimate_jacobian(used, rho[1:], float(rho[0]), fit_offset=cfg.jacobian_fit_offset)
         s["l"] = step_direction(J, alpha, cfg.lam, cfg.xi)
         check = s.pop("check_success_rate", None)
-        self.open_phase(next_alpha(alpha, s["l"]), J=J.tolist(), jacobian_rho=rho.tolist(),
+        self.open_phase(next_alpha(alpha, s["l"]), counts, J=J.tolist(), jacobian_rho=rho.tolist(),
                         jacobian_deltas=used.tolist(), check_success_rate=check, skipped=False)
         s["stage"] = "train"
         self.commit(self.base_record("jacobian") | {
@@ -433,13 +448,18 @@ class _Loop:
 
     def step_final_start(self) -> None:
         s = self.s
-        s["target"] = np.ones(self.D)
-        s["stage"] = "final_train"
+        s["l"] = np.zeros(self.D)
+        self.open_phase(np.ones(self.D), final=True)   # counts its check's episodes too
         rate = self.evaluate(s["target"])
         record = self.base_record("final_check") | {"success_rate": rate,
                                                     "threshold": self.cfg.target_success}
+        s["phase_record"]["check_success_rate"] = rate
         if rate >= self.cfg.target_success:
+            s["phase_record"]["skipped"] = True
+            self.close_phase(final_success_rate=rate)
             s["stage"] = "done"
+        else:
+            s["stage"] = "final_train"
         self.commit(record)
 
     def step_train(self, final: bool) -> None:
@@ -563,14 +583,14 @@ def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bo
     """
     cfg = config
     cfg.validate()
-    D = alpha_dim(cfg.task, cfg.robot)
-    cfg.validate(D)
     run_dir: RunDir | None = None
     checkpoint = None
     if out_dir is not None and resume and (Path(out_dir) / "config.json").is_file():
         run_dir = RunDir.open(out_dir)
         _check_resume(run_dir, cfg)
         checkpoint = run_dir.load_checkpoint()
+    D = alpha_dim(cfg.task, cfg.robot)
+    cfg.validate(D)
     expert = None
     if checkpoint is None and cfg.method != "scratch":
         expert = load_policy(cfg.expert)   # type: ignore[arg-type]  (validate() ensured a path)
@@ -587,11 +607,10 @@ def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bo
     if sampler_factory is None:
         from herd_core.sampler import Sampler
 
-        def sampler_factory(c: TransferConfig) -> SamplerLike:
-            return Sampler(c.task, c.robot, workers=c.workers, seed=c.seed,
-                           envs_per_worker=c.envs_per_worker)
-
-    sampler = sampler_factory(cfg)
+        sampler: SamplerLike = Sampler(cfg.task, cfg.robot, workers=cfg.workers, seed=cfg.seed,
+                                       envs_per_worker=cfg.envs_per_worker)
+    else:
+        sampler = sampler_factory(cfg)
     try:
         if sampler.alpha_dim != D:
             raise ValueError(f"sampler has D = {sampler.alpha_dim}, evolution space D = {D}")
@@ -609,7 +628,8 @@ def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bo
                     seed=int(np.random.default_rng([cfg.seed, 1]).integers(_SEED_HIGH)),
                     init_log_std=cfg.scratch_init_log_std)
             else:
-                policy = expert   # type: ignore[assignment]
+                assert expert is not None  # loaded above for every method but scratch
+                policy = expert
             loop.fresh(policy.copy())
         result = loop.loop()
     finally:

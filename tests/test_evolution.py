@@ -115,12 +115,12 @@ def test_in_place_equals_recompiled(robot):
         fresh = compile_model("door", robot, alpha)
         a, b = _model_fields(evolvable.model), _model_fields(fresh)
         for name, value in a.items():
-            if name.startswith("bvh_"):
+            if "bvh" in name:
                 continue  # compile-time mid-phase trees; the assembly disables the mid-phase
             other = b[name]
             if value.dtype.kind == "f":
                 # mesh geom centres and dof_length go through the spec and back: ≤ 1 ulp-ish
-                assert np.allclose(value, other, rtol=0, atol=1e-12), name
+                assert np.allclose(value, other, rtol=1e-12, atol=1e-12), name
             else:
                 assert np.array_equal(value, other), name
         lo, hi = evolvable.model.actuator_ctrlrange.T

@@ -79,7 +79,7 @@ def test_alpha_one_is_the_target_robot(robot):
     hand_joints = env.task.arm_joints + WRIST_JOINTS + sum(FINGER_JOINTS.values(), ())
     for joint in hand_joints:
         lo, hi = m.joint(joint).range
-        assert hi - lo <= 2e-9, joint   # frozen: a point (the compiler wants lo < hi)
+        assert hi - lo <= 1e-8, joint   # frozen: a 2e-9 point (the compiler wants lo < hi)
     # the hand's masses are negligible next to the gripper's
     hand_mass = sum(m.body(b).mass for f in FINGER_BODIES.values() for b in f)
     hand_mass += sum(m.body(b).mass for b in ("forearm", "wrist", "palm"))

@@ -15,6 +15,7 @@ from herd_core.assembly.targets import (
     arm_spec,
     attach_gripper,
     attach_unprefixed,
+    compile_quietly,
     gripper_spec,
     robosuite_arm_model,
     robosuite_gripper_model,
@@ -41,7 +42,7 @@ def _ours(robot: str) -> mujoco.MjModel:
     arm, a_info = arm_spec(robot)
     grip, g_info = gripper_spec(robot)
     attach_gripper(arm, a_info, grip, g_info)
-    return arm.compile()
+    return compile_quietly(arm)
 
 
 def _assert_same(ours: mujoco.MjModel, ref: mujoco.MjModel, obj: str, fields: list[str],
@@ -185,7 +186,7 @@ def test_gripper_close_sign_closes_the_fingers(robot: str) -> None:
     mount = world.worldbody.add_body(name="mount", mass=1.0, inertia=[1.0, 1.0, 1.0])
     mount.add_joint(name="mount_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, armature=1e4)
     attach_unprefixed(mount.add_frame(), spec.body(info.root_body))
-    m = world.compile()
+    m = compile_quietly(world)
     pads = robosuite_gripper_model(robot).important_geoms
     left = [m.geom(g).id for g in pads["left_fingerpad"]]
     right = [m.geom(g).id for g in pads["right_fingerpad"]]

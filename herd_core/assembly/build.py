@@ -191,6 +191,11 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
 
     # -- the hand on the flange -----------------------------------------------------------------
     mount_pos, mount_quat = placement.MOUNT_FRAME[robot]
+    # attach_body brings the source's sensors and other non-tree elements along: keep only the
+    # hand in its copy of the scene (deleting a body deletes what refers to it).
+    for body in list(hand.worldbody.bodies):
+        if body.name != "forearm":
+            hand.delete(body)
     fa = hand.body("forearm")
     fa.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
     fa.pos = [0, 0, 0]
@@ -228,6 +233,9 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         # The knuckle keeps its orientation and moves to the finger's mount (knuckle_position):
         # the finger rides on it with the fixed offset that is exact once it arrives.
         rel = _mul(_inv(q_f[0], _mat(knuckle.quat)), q_f)
+        # the attached body keeps its own offset from its gripper parent: the frame takes the rest
+        own = (np.array(g_spec.body(fb).pos, float), _mat(g_spec.body(fb).quat))
+        rel = _mul(rel, _inv(*own))
         knuckle_targets[f] = q_f[0]
         # A copy holding only this finger: attach_body brings the source's sensors, actuators
         # and assets along, and those of the base and the other fingers are attached elsewhere.
@@ -241,6 +249,13 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         knuckle.add_frame(pos=rel[0], quat=_quat_from_mat(rel[1])).attach_body(
             finger_src.body(fb), "", "")
         part_bodies[f] = tuple(_subtree(scene.body(fb)))
+
+    # Name the gripper's anonymous (visual) geoms, so the evolution and the viewer can address them.
+    for bodies in part_bodies.values():
+        for body in bodies:
+            for k, geom in enumerate(scene.body(body).geoms):
+                if not geom.name:
+                    geom.name = f"{body}_geom{k}"
 
     eef = (np.asarray(g_info.eef_pos, float), _mat(g_info.eef_quat))
     grasp_site_in_palm = _mul(gripper_in_palm, eef)[0]
@@ -269,6 +284,11 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     for hb in hand_bodies:
         for rb in robot_bodies:
             scene.add_exclude(bodyname1=hb, bodyname2=rb)
+    # In robosuite each finger is a child of the gripper body it hangs from, and MuJoCo skips
+    # parent-child contacts; riding on the knuckles they are no longer related, so say it.
+    for fb in finger_map.values():
+        parent = gm.body(int(gm.body_parentid[gm.body(fb).id])).name
+        scene.add_exclude(bodyname1=parent, bodyname2=fb)
 
     meta = dict(
         arm=ArmLayout(joints=tuple(arm_info.joint_names), actuators=tuple(arm_info.actuator_names),

@@ -96,14 +96,22 @@ class _Reader:
         self.spec = spec
         self.model = spec.copy().compile()
 
-    def geom_pos_scaled(self, geom: str, factor: float) -> FieldBinding:
-        """Scale a geom's offset in its body; mesh geoms carry the compiler's centring offset."""
+    def geom_pos_scaled(self, geom: str, factor: float, *, grow: bool = False) -> FieldBinding:
+        """Scale a geom's offset in its body by ``factor`` (or grow it from ``factor`` to 1).
+
+        Mesh geoms carry the compiler's centring offset; a shrinking part keeps it (the visual
+        mesh is scaled about its centre by the viewer), a growing part grows from its body origin.
+        """
         pos = self.get("geom", geom, "pos")
         if self.spec.geom(geom).type != mujoco.mjtGeom.mjGEOM_MESH:
-            return _scale("geom", geom, "pos", pos, factor)
+            b = _scale("geom", geom, "pos", pos, factor)
+            return FieldBinding(b.kind, b.name, b.attr, b.index, b.target, b.source) if grow else b
         centre = np.array(self.model.geom(geom).pos) - pos
-        return FieldBinding("geom", geom, "pos", (0, 1, 2), tuple(pos + centre),
-                            tuple(pos * factor + centre), spec_offset=tuple(-centre))
+        full = pos + centre
+        small = factor * full if grow else pos * factor + centre
+        src, tgt = (small, full) if grow else (full, small)
+        return FieldBinding("geom", geom, "pos", (0, 1, 2), tuple(src), tuple(tgt),
+                            spec_offset=tuple(-centre))
 
     def get(self, kind: str, name: str, attr: str) -> np.ndarray:
         element = getattr(self.spec, kind)(name)
@@ -327,7 +335,19 @@ def _grow_gripper_part(r: _Reader, bodies: Iterable[str]
     MESH_COLLISION_THRESHOLD (their collision flags are off below it).
     """
     out, switches = [], []
-    for body in bodies:
+    bodies = tuple(bodies)
+    for k, body in enumerate(bodies):
+        if r.model.body(body).mass[0] == 0 and not r.body_geoms(body):
+            continue  # a massless site frame (robosuite's eef): nothing physical to grow
+        if k:  # the part grows out of its root: inner offsets from ε to robosuite's
+            pos = r.get("body", body, "pos")
+            out.append(FieldBinding("body", body, "pos", (0, 1, 2), tuple(pos * EPS), tuple(pos)))
+        for geom in r.body_geoms(body):
+            out.append(r.geom_pos_scaled(geom, EPS, grow=True))
+        if not r.spec.body(body).explicitinertial:
+            continue
+        ipos = r.get("body", body, "ipos")
+        out.append(FieldBinding("body", body, "ipos", (0, 1, 2), tuple(ipos * EPS), tuple(ipos)))
         mass = r.get("body", body, "mass")
         inertia = r.get("body", body, "inertia")
         out.append(FieldBinding("body", body, "mass", (0,), tuple(mass * MASS_EPS), tuple(mass)))

@@ -16,17 +16,23 @@ recomputes and prints them, and by tests/test_targets.py):
 4. Reach at alpha = 1: the hand's forearm and wrist shrink away and the gripper sits on the flange,
    so the flange must carry robosuite's grip site (``eef``) to the task's workspace. Workspace
    points come from the gym env sources (``gymnasium_robotics/envs/adroit_hand/*.py``,
-   ``reset_model`` ranges) and the scene XMLs; see :func:`workspace_targets`. Each is solved
-   with the gripper pointing along the forearm's rest orientation (the DAPG experts keep the hand
-   axis within about +-20 deg of it), and table-level grasp points also pitched down by 0.75 rad
-   (the ADROIT arm's own ARRx limit). Every target must be reached with IK residual <= 1 mm.
+   ``reset_model`` ranges and the success angle) and the scene XMLs; see
+   :func:`workspace_targets`. Points in the air are solved with the gripper along the forearm's
+   rest orientation (the DAPG experts keep the hand axis within about +-20 deg of it); objects
+   lying on the table with the gripper pitched down by 0.75 rad (the ADROIT arm's own ARRx limit),
+   since a horizontal gripper would put its lower finger through the table. Every target must be
+   reached by IK seeded at home with residual <= 1 mm (and 1 mrad).
+5. The base stands outside the table's footprint and faces the workspace (yaw within 60 deg of
+   the direction to the centre of the home and target flange positions).
 
 The search (:func:`search_placement`) is a coarse grid over base position and yaw, a damped least
 squares IK for the home posture per candidate (several seeds, null-space pull toward robosuite's
-``init_qpos``), reach IK seeded from home, then a contact/clearance check in the combined scene for
-the best candidates and a local refinement around the winner. The score is the smaller of the
-joint margin at home and the joint margin over all reach solutions, minus a penalty for reach
-postures in which robot links touch the scene; ties go to larger clearance.
+``init_qpos``), reach IK seeded from home, a local refinement around the best candidates, then a
+contact/clearance check in the combined scene. Ranking: the hard criteria first (everything
+reached, no rest contact), then home margin >= 0.3 rad, then the score: the smaller of the joint
+margin at home and over all reach solutions, minus 0.1 per reach posture in which a robot link
+touches fixed scene geometry (table, door frame, nail board); ties go to the larger home margin,
+then to the larger clearance.
 """
 
 from __future__ import annotations
@@ -40,7 +46,14 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from herd_core.assembly.targets import ROBOTS, ArmInfo, arm_spec, attach_unprefixed, gripper_spec
+from herd_core.assembly.targets import (
+    ROBOTS,
+    ArmInfo,
+    arm_spec,
+    attach_unprefixed,
+    compile_quietly,
+    gripper_spec,
+)
 from herd_core.assets import adroit_asset_dir
 from herd_core.kinematics import body_pose, quat_error, solve_pose_ik
 
@@ -49,6 +62,7 @@ FOREARM_BODY = "forearm"
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
+Vec = Sequence[float] | np.ndarray  # anything np.asarray turns into a float vector
 
 # gym's forearm pose, as written in gymnasium_robotics/envs/assets/adroit_hand/adroit_{task}.xml:
 # <body name="forearm" pos="0 -0.7 0.2" euler="-1.57 0 3.14"> (compiler angle="radian", eulerseq
@@ -113,7 +127,7 @@ def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-def _mat(quat: Sequence[float]) -> np.ndarray:
+def _mat(quat: Vec) -> np.ndarray:
     m = np.zeros(9)
     mujoco.mju_quat2Mat(m, np.asarray(quat, float))
     return m.reshape(3, 3)
@@ -125,13 +139,13 @@ def _quat(mat: np.ndarray) -> np.ndarray:
     return q
 
 
-def _mul_quat(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+def _mul_quat(a: Vec, b: Vec) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_mulQuat(q, np.asarray(a, float), np.asarray(b, float))
     return q
 
 
-def _inv_quat(a: Sequence[float]) -> np.ndarray:
+def _inv_quat(a: Vec) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_negQuat(q, np.asarray(a, float))
     return q
@@ -152,7 +166,7 @@ def gym_forearm_pose(task: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def flange_pose_for_forearm(
-    robot: str, forearm_pos: Sequence[float], forearm_quat: Sequence[float]
+    robot: str, forearm_pos: Vec, forearm_quat: Vec
 ) -> tuple[np.ndarray, np.ndarray]:
     """World pose of the flange that puts the forearm frame at the given pose (F = E * M)."""
     m_pos, m_quat = MOUNT_FRAME[robot]
@@ -189,7 +203,7 @@ def attach_adroit_to_robot(
     task: str,
     robot: str,
     *,
-    base_pose: tuple[Sequence[float], float] | None = None,
+    base_pose: tuple[Vec, float] | None = None,
     exclude_hand_robot: bool = True,
 ) -> ArmInfo:
     """Replace gym's free-standing hand in ``scene`` by the hand mounted on the target arm.
@@ -257,15 +271,15 @@ def attach_adroit_to_robot(
 
 
 def build_check_model(
-    task: str, robot: str, base_pose: tuple[Sequence[float], float] | None = None
+    task: str, robot: str, base_pose: tuple[Vec, float] | None = None
 ) -> tuple[mujoco.MjModel, ArmInfo]:
     """Compile gym's ``task`` scene with the hand mounted on ``robot`` (see attach_adroit_to_robot)."""
     scene = mujoco.MjSpec.from_file(str(gym_scene_path(task)))
     info = attach_adroit_to_robot(scene, task, robot, base_pose=base_pose)
-    return scene.compile(), info
+    return compile_quietly(scene), info
 
 
-def set_base_pose(model: mujoco.MjModel, info: ArmInfo, base_pose: tuple[Sequence[float], float]) -> None:
+def set_base_pose(model: mujoco.MjModel, info: ArmInfo, base_pose: tuple[Vec, float]) -> None:
     """Move the arm base of a compiled check/assembly model in place (model state, no recompile)."""
     bid = model.body(info.root_body).id
     model.body_pos[bid] = np.asarray(base_pose[0], float)
@@ -281,27 +295,36 @@ def set_base_pose(model: mujoco.MjModel, info: ArmInfo, base_pose: tuple[Sequenc
 class WorkspaceTarget:
     """A point the gripper's grip site must reach at alpha = 1, with the approach to use.
 
-    ``approach`` is "forearm" (the forearm's rest orientation) or "pitched" (that, pitched down
-    by APPROACH_PITCH about world x). ``scene_state`` lists (body, pos) overrides that put the
-    scene in the randomised state this target belongs to (e.g. where the door frame is).
+    ``approach`` is "forearm" (the forearm's rest orientation: gripper axis horizontal along +y,
+    closing axis vertical) or "pitched" (that, pitched down by APPROACH_PITCH about world x).
+    Objects lying on the table are grasped pitched: with a horizontal gripper the lower finger
+    would have to pass through the table top. ``scene_state`` lists (body, pos) overrides and
+    ``scene_qpos`` (joint, value) settings that put the scene in the state this target belongs
+    to (where the door frame is, how far the door is open).
     """
 
     label: str
     grip_pos: Vec3
     approach: str
     scene_state: tuple[tuple[str, Vec3], ...] = ()
+    scene_qpos: tuple[tuple[str, float], ...] = ()
 
 
-def _corners(lo: Sequence[float], hi: Sequence[float]) -> list[np.ndarray]:
+def _corners(lo: Vec, hi: Vec) -> list[np.ndarray]:
     return [np.array(c, float) for c in itertools.product(*zip(lo, hi, strict=True))]
 
 
-def _site_after(m: mujoco.MjModel, state: dict[str, np.ndarray], site: str) -> np.ndarray:
-    """World position of ``site`` with bodies moved as in ``state`` (``m`` is restored)."""
+def _site_after(
+    m: mujoco.MjModel, state: dict[str, np.ndarray], site: str, qpos: dict[str, float] | None = None
+) -> np.ndarray:
+    """World position of ``site`` with bodies moved as in ``state`` and joints set as in
+    ``qpos`` (``m`` is restored)."""
     saved = {b: np.array(m.body_pos[m.body(b).id]) for b in state}
     for body, pos in state.items():
         m.body_pos[m.body(body).id] = pos
     d = mujoco.MjData(m)
+    for joint, value in (qpos or {}).items():
+        d.qpos[m.joint(joint).qposadr[0]] = value
     mujoco.mj_kinematics(m, d)
     for body, pos in saved.items():
         m.body_pos[m.body(body).id] = pos
@@ -313,23 +336,32 @@ def _v3(a: Iterable[float]) -> Vec3:
     return (x, y, z)
 
 
+# adroit_door.py: the episode counts as solved when door_hinge >= 1.35 rad.
+DOOR_OPEN = 1.35
+
+
 def workspace_targets(task: str) -> tuple[WorkspaceTarget, ...]:
     """Grip-site targets covering ``task``'s workspace (sources in the comments)."""
     out: list[WorkspaceTarget] = []
     gym = mujoco.MjModel.from_xml_path(str(gym_scene_path(task)))
     if task == "door":
         # adroit_door.py reset_model: frame body_pos x ~ U(-0.3, -0.2), y ~ U(0.25, 0.35),
-        # z ~ U(0.252, 0.35). Target: the handle site S_handle, at the corners and the centre.
+        # z ~ U(0.252, 0.35). Target: the handle site S_handle, at the corners and the centre,
+        # with the door closed and opened to the success angle (the handle's sweep toward -y).
         lo, hi = (-0.3, 0.25, 0.252), (-0.2, 0.35, 0.35)
         frames = _corners(lo, hi) + [(np.array(lo) + np.array(hi)) / 2]
         for i, f in enumerate(frames):
-            handle = _site_after(gym, {"frame": f}, "S_handle")
-            out.append(WorkspaceTarget(f"handle{i}", _v3(handle), "forearm", (("frame", _v3(f)),)))
+            state = (("frame", _v3(f)),)
+            for hinge in (0.0, DOOR_OPEN):
+                handle = _site_after(gym, {"frame": f}, "S_handle", {"door_hinge": hinge})
+                label = f"handle{i}" + ("_open" if hinge else "")
+                out.append(WorkspaceTarget(label, _v3(handle), "forearm", state,
+                                           (("door_hinge", hinge),) if hinge else ()))
     elif task == "hammer":
-        # adroit_hammer.xml: the hammer ("Object") lies at (0, -0.2, 0.035), handle along x.
-        # adroit_hammer.py reset_model: nail_board z ~ U(0.1, 0.25); the nail head is site S_target.
+        # adroit_hammer.xml: the hammer ("Object") lies on the table at (0, -0.2, 0.035), handle
+        # along x. adroit_hammer.py reset_model: nail_board z ~ U(0.1, 0.25); the nail head is
+        # site S_target.
         handle = np.array([0.0, -0.2, 0.035])
-        out.append(WorkspaceTarget("tool", _v3(handle), "forearm"))
         out.append(WorkspaceTarget("tool", _v3(handle), "pitched"))
         out.append(WorkspaceTarget("tool_lifted", _v3(handle + [0, 0, 0.15]), "forearm"))
         for z in (0.1, 0.175, 0.25):
@@ -338,13 +370,11 @@ def workspace_targets(task: str) -> tuple[WorkspaceTarget, ...]:
             out.append(WorkspaceTarget(f"nail_z{z:g}", _v3(nail), "forearm", board))
     elif task == "relocate":
         # adroit_relocate.py reset_model: Object x ~ U(-0.15, 0.15), y ~ U(-0.15, 0.3), z = 0.035
-        # (the XML's); target site x, y ~ U(-0.2, 0.2), z ~ U(0.15, 0.35).
+        # (the XML's, on the table); target site x, y ~ U(-0.2, 0.2), z ~ U(0.15, 0.35).
         objs = _corners((-0.15, -0.15), (0.15, 0.3)) + [np.array([0.0, 0.075])]
         for i, (x, y) in enumerate(objs):
             p = (float(x), float(y), 0.035)
-            state = (("Object", p),)
-            out.append(WorkspaceTarget(f"object{i}", p, "forearm", state))
-            out.append(WorkspaceTarget(f"object{i}", p, "pitched", state))
+            out.append(WorkspaceTarget(f"object{i}", p, "pitched", (("Object", p),)))
         goals = _corners((-0.2, -0.2, 0.15), (0.2, 0.2, 0.35)) + [np.array([0.0, 0.0, 0.25])]
         for i, g in enumerate(goals):
             out.append(WorkspaceTarget(f"goal{i}", _v3(g), "forearm"))
@@ -353,7 +383,7 @@ def workspace_targets(task: str) -> tuple[WorkspaceTarget, ...]:
     return tuple(out)
 
 
-def approach_quat(forearm_quat: Sequence[float], approach: str) -> np.ndarray:
+def approach_quat(forearm_quat: Vec, approach: str) -> np.ndarray:
     """World orientation of the forearm frame for an approach (see WorkspaceTarget), given the
     forearm's rest orientation (``gym_forearm_pose(task)[1]``)."""
     fq = np.asarray(forearm_quat, float)
@@ -378,7 +408,7 @@ class ReachResult:
     pos_err: float
     rot_err: float
     margin: float  # min joint-limit margin of the IK solution (rad)
-    robot_contacts: int  # contacts of robot geoms with the scene in that posture
+    robot_contacts: int  # contacts of robot geoms with static scene geoms (table, door frame, ...)
     q: tuple[float, ...]
 
 
@@ -425,8 +455,15 @@ class PlacementReport:
             f"{self.rest_contacts} (self {len(self.rest_self_contacts)}), clearance {self.rest_clearance * 100:.1f} cm | reach "
             f"{sum(r.pos_err <= REACH_TOL and r.rot_err <= REACH_TOL for r in self.reach)}"
             f"/{len(self.reach)} (worst {worst.pos_err if worst else 0:.1e} m), margin "
-            f"{self.reach_margin:.2f} rad, postures touching the scene {self.reach_contacts}"
+            f"{self.reach_margin:.2f} rad, postures touching fixed scene {self.reach_contacts}"
         )
+
+
+def _reach_nullspace(info: ArmInfo) -> dict:
+    """IK options for reach postures: a null-space pull toward the joint-range centre, so the
+    redundant arm uses its self-motion to stay away from limits (what a differential-IK
+    controller with a posture task would do)."""
+    return {"rest_q": np.array(info.joint_ranges).mean(axis=1), "rest_gain": 0.1}
 
 
 def _wrap_continuous(q: np.ndarray, info: ArmInfo) -> np.ndarray:
@@ -452,6 +489,24 @@ def _robot_contacts(model: mujoco.MjModel, data: mujoco.MjData, robot_geoms: set
         (int(data.contact.geom1[i]) in robot_geoms) != (int(data.contact.geom2[i]) in robot_geoms)
         for i in range(data.ncon)
     )
+
+
+def _static_contacts(
+    model: mujoco.MjModel, data: mujoco.MjData, robot_geoms: set[int]
+) -> int:
+    """Contacts between a robot geom and a geom fixed to the world (table, door frame, board).
+
+    Used for reach postures: touching the object being manipulated (the door's handle and
+    panel, the ball) is part of the task, running a link into the furniture is not.
+    """
+    count = 0
+    for i in range(data.ncon):
+        g1, g2 = int(data.contact.geom1[i]), int(data.contact.geom2[i])
+        if (g1 in robot_geoms) == (g2 in robot_geoms):
+            continue
+        other = g2 if g1 in robot_geoms else g1
+        count += int(model.body_weldid[model.geom_bodyid[other]]) == 0
+    return count
 
 
 def _self_contacts(model: mujoco.MjModel, data: mujoco.MjData, robot_geoms: set[int]) -> set[str]:
@@ -512,8 +567,8 @@ def _apply_state(model: mujoco.MjModel, defaults: dict[str, np.ndarray], state: 
 def evaluate_placement(
     task: str,
     robot: str,
-    base_pose: tuple[Sequence[float], float],
-    home_qpos: Sequence[float],
+    base_pose: tuple[Vec, float],
+    home_qpos: Vec,
     *,
     model: mujoco.MjModel | None = None,
     info: ArmInfo | None = None,
@@ -525,6 +580,7 @@ def evaluate_placement(
     """
     if model is None or info is None:
         model, info = build_check_model(task, robot, base_pose)
+    assert model is not None and info is not None
     set_base_pose(model, info, base_pose)
     targets = workspace_targets(task)
     state_bodies = {b for t in targets for b, _ in t.scene_state}
@@ -560,12 +616,14 @@ def evaluate_placement(
         _, e_quat = flange_pose_for_forearm(robot, np.zeros(3), approach_quat(fquat, t.approach))
         e_pos = np.asarray(t.grip_pos) - _mat(e_quat) @ grip
         d.qpos[:] = model.qpos0
+        for joint, value in t.scene_qpos:
+            d.qpos[model.joint(joint).qposadr[0]] = value
         q, pe, re = solve_pose_ik(model, d, info.joint_names, info.ee_body, e_pos, e_quat, q_home,
-                                  pos_tol=1e-9, rot_tol=1e-9, max_iters=300)
+                                  pos_tol=1e-9, rot_tol=1e-9, max_iters=300, **_reach_nullspace(info))
         d.qpos[qadr] = q
         mujoco.mj_forward(model, d)
         reach.append(ReachResult(t.label, t.approach, pe, re, float(info.joint_margin(q).min()),
-                                 _robot_contacts(model, d, robot_geoms), tuple(map(float, q))))
+                                 _static_contacts(model, d, robot_geoms), tuple(map(float, q))))
     _apply_state(model, defaults, ())
     return PlacementReport(
         task=task, robot=robot,
@@ -597,11 +655,13 @@ class _Candidate:
     reach_ok: bool
 
     @property
-    def key(self) -> tuple[bool, float]:
-        return (not self.reach_ok, -min(self.home_margin, self.reach_margin))
+    def key(self) -> tuple[bool, bool, float, float]:
+        # Sort order: reaches everything, has the wanted margin at home, larger worst margin.
+        return (not self.reach_ok, self.home_margin < MIN_MARGIN,
+                -min(self.home_margin, self.reach_margin), -self.home_margin)
 
 
-def _to_base(base: tuple[Sequence[float], float], pos: np.ndarray, quat: np.ndarray):
+def _to_base(base: tuple[Vec, float], pos: np.ndarray, quat: np.ndarray):
     inv = yaw_quat(-base[1])
     return _mat(inv) @ (np.asarray(pos) - np.asarray(base[0])), _mul_quat(inv, quat)
 
@@ -638,7 +698,7 @@ def _reach_ik(arm_m, info: ArmInfo, base, q_home, flange_targets) -> tuple[bool,
     for e_pos, e_quat in flange_targets:
         p, q = _to_base(base, e_pos, e_quat)
         sol, pe, re = solve_pose_ik(arm_m, d, info.joint_names, info.ee_body, p, q, q_home,
-                                    pos_tol=1e-6, rot_tol=1e-6, max_iters=100)
+                                    pos_tol=1e-6, rot_tol=1e-6, max_iters=100, **_reach_nullspace(info))
         margin = min(margin, float(info.joint_margin(sol).min()))
         if pe > REACH_TOL or re > REACH_TOL:
             return False, margin
@@ -655,13 +715,14 @@ def _flange_targets(task: str, robot: str) -> list[tuple[np.ndarray, np.ndarray]
     return out
 
 
-def _inside_table(pos: Sequence[float]) -> bool:
-    # The ADROIT table top is the box |x|, |y| <= 0.45, z in [-0.05, 0] (adroit_*.xml "table");
-    # keep the base out of its footprint (with 5 cm to spare) unless it stands above it.
-    return abs(pos[0]) < 0.5 and abs(pos[1]) < 0.5 and pos[2] < 0.05
+def _inside_table(pos: Vec) -> bool:
+    # The ADROIT table top is the box |x|, |y| <= 0.45, z in [-0.05, 0] (adroit_*.xml "table"):
+    # keep the base out of its footprint, with 5 cm to spare, at any height (the table is the
+    # workspace; a base on or over it would stand in the way).
+    return abs(pos[0]) < 0.5 and abs(pos[1]) < 0.5
 
 
-def _faces(base: tuple[Sequence[float], float], centre: np.ndarray, tol: float) -> bool:
+def _faces(base: tuple[Vec, float], centre: np.ndarray, tol: float) -> bool:
     """Does the base's x axis point at ``centre`` (xy) within ``tol`` rad? Robots face their work."""
     dx, dy = centre[0] - base[0][0], centre[1] - base[0][1]
     diff = math.atan2(dy, dx) - base[1]
@@ -672,10 +733,10 @@ def search_placement(
     task: str,
     robot: str,
     *,
-    xs: Sequence[float] = (-0.8, -0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6, 0.8),
-    ys: Sequence[float] = (-1.4, -1.2, -1.0, -0.8, -0.6, -0.4, -0.2, 0.0),
-    zs: Sequence[float] = (-0.6, -0.4, -0.2, 0.0),
-    yaws_deg: Sequence[float] = (-135, -90, -45, 0, 45, 90, 135, 180),
+    xs: Vec = (-1.0, -0.8, -0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6, 0.8, 1.0),
+    ys: Vec = (-1.4, -1.2, -1.0, -0.8, -0.6, -0.4, -0.2, 0.0, 0.2, 0.4),
+    zs: Vec = (-0.6, -0.4, -0.2, 0.0, 0.2),
+    yaws_deg: Vec = (-135, -90, -45, 0, 45, 90, 135, 180),
     facing_tol_deg: float = 60.0,
     n_refine: int = 3,
     n_check: int = 6,
@@ -730,11 +791,12 @@ def search_placement(
                     key=lambda c: c.key)
 
     model, _ = build_check_model(task, robot, ranked[0].base)
-    best: tuple[tuple[bool, float, float], PlacementReport] | None = None
+    best: tuple[tuple[bool, bool, float, float, float], PlacementReport] | None = None
     for c in ranked[:n_check]:
         q = polish_home(model, info, task, c.base, c.q_home)
         rep = evaluate_placement(task, robot, c.base, q, model=model, info=info)
-        key = (rep.rest_contacts == 0 and rep.reach_ok, rep.score, rep.rest_clearance)
+        key = (rep.rest_contacts == 0 and rep.reach_ok, rep.home_margin >= MIN_MARGIN, rep.score,
+               rep.home_margin, rep.rest_clearance)
         if verbose:
             print("  candidate", rep.summary(), flush=True)
         if best is None or key > best[0]:
@@ -745,7 +807,7 @@ def search_placement(
 
 
 def polish_home(
-    model: mujoco.MjModel, info: ArmInfo, task: str, base: tuple[Sequence[float], float], q0
+    model: mujoco.MjModel, info: ArmInfo, task: str, base: tuple[Vec, float], q0
 ) -> tuple[float, ...]:
     """Home posture from ``q0``, polished so the forearm body of ``model`` meets gym's pose exactly."""
     set_base_pose(model, info, base)

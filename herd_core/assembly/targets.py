@@ -499,11 +499,20 @@ def attach_gripper(
     return attach_unprefixed(arm.body(arm_info.ee_body).add_frame(), root)
 
 
+def compile_quietly(spec: mujoco.MjSpec) -> mujoco.MjModel:
+    """``spec.compile()`` without the empty-prefix attach warning (see :func:`attach_unprefixed`)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        return spec.compile()
+
+
 def attach_unprefixed(frame: mujoco.MjsFrame, body: mujoco.MjsBody) -> mujoco.MjsBody:
     """``frame.attach_body(body, "", "")`` without MuJoCo's empty-prefix warning.
 
     The warning only says that such a model may not round-trip through XML saving; the names
     attached here are unique already (robosuite prefixes them, the ADROIT hand replaces its own).
+    MuJoCo also prints it from C (and appends it to MUJOCO_LOG.TXT); that copy cannot be silenced
+    without replacing MuJoCo's process-wide warning handler, which this module does not do.
     """
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")

@@ -1,0 +1,175 @@
+"""Offline teaching scenes: ``.viser`` recordings and standalone HTML pages of an evolution.
+
+``record(...)`` (``herd record``; ``python -m app.record --help``) builds the explorer's scene
+of one task × robot on a private viser server that no browser ever connects to, animates it,
+and saves what viser's scene serializer captured:
+
+* ``kind="sweep"``: the robot morphs from the source (α = 0) to the target (α = 1) along the
+  diagonal α = a·1, in its home posture (kinematics only, no physics), with an α label;
+* ``kind="replay"``: a policy runs one episode at a fixed α (the physics of that robot).
+
+``STEM.viser`` plays in viser's client (``viser-build-client --out-dir DIR`` copies it, then
+open ``DIR/index.html?playbackPath=STEM.viser`` from any static file server), ``STEM.html``
+embeds the same recording in a single page that opens from disk with no Python and no
+network. Meshes are decimated (``max_faces`` per mesh) so that a recording stays small.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from app.morph import MeshMorph, collision_standins, rigid_mesh_geoms
+from app.scene import MujocoScene, SceneConfig
+
+KINDS = ("sweep", "replay")
+
+
+@dataclass(frozen=True)
+class Recording:
+    viser_path: Path
+    html_path: Path | None
+    frames: int
+    duration: float
+
+
+def _camera(server: viser.ViserServer, env) -> np.ndarray:
+    palm = np.asarray(env.data.xpos[env.model.body("palm").id], dtype=np.float64)
+    server.initial_camera.look_at = tuple(palm)
+    server.initial_camera.position = tuple(palm + np.array([0.75, 0.25, 0.45]))
+    return palm
+
+
+def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "static_scenes", *,
+           kind: str = "sweep", frames: int = 40, fps: float = 10.0, hold: float = 1.0,
+           policy: str | Path | None = None, alpha: float = 0.0, seed: int = 0,
+           steps: int = 200, every: int = 2, max_faces: int | None = 1500,
+           stem: str | None = None, html: bool = True) -> Recording:
+    """Write ``STEM.viser`` (and ``STEM.html``) into ``out_dir``; returns their paths.
+
+    Sweep: ``frames`` robots from α = 0 to 1 shown at ``fps``, the last held ``hold`` s.
+    Replay: ``steps`` env steps of ``policy`` on F(α·1) from scene seed ``seed``, every
+    ``every``-th step recorded, played in real time.
+    """
+    import herd_core
+    from app.replay import check_policy_fits, load_policy_file
+
+    if kind not in KINDS:
+        raise ValueError(f"unknown kind {kind!r}; valid: {', '.join(KINDS)}")
+    if kind == "replay" and policy is None:
+        raise ValueError("a replay recording needs a policy file")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = stem or f"{kind}_{task}_{robot}"
+    env = herd_core.make_env(task, robot, seed=seed)
+    loaded = None
+    if kind == "replay":
+        loaded = load_policy_file(policy)  # type: ignore[arg-type]
+        check_policy_fits(loaded, env.observation_space.shape[0], env.action_space.shape[0],
+                          task)
+        env.set_alpha(np.full(env.space.dim, float(alpha)))
+    obs, _ = env.reset(seed=seed)
+    model, data = env.model, env.data
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        morph = MeshMorph(model, env.space)
+        scene = MujocoScene(server, model, SceneConfig(max_mesh_faces=max_faces),
+                            exclude=collision_standins(model),
+                            rigid_meshes=rigid_mesh_geoms(model, env.space,
+                                                          morph.scaled_geoms))
+        palm = _camera(server, env)
+        label = server.scene.add_label("/caption", "", position=tuple(palm + [0.0, 0.0, 0.18]),
+                                       font_screen_scale=1.2)
+
+        def show(text: str) -> None:
+            scene.update(data)
+            scene.refresh_shapes(model, morph.scale(model))
+            label.text = text
+
+        show(f"{robot}: α = 0 (ADROIT)" if kind == "sweep" else
+             f"{robot}, α = {alpha:.2f}: {Path(str(policy)).name}")
+        # Two serializers: serialize() may run once and as_html() calls it.
+        sers = [server.get_scene_serializer() for _ in range(2 if html else 1)]
+        n = 0
+        if kind == "sweep":
+            dt = 1.0 / fps
+            for k in range(frames):
+                a = k / max(frames - 1, 1)
+                env.set_alpha(np.full(env.space.dim, a))  # mj_forward included
+                show(f"{robot}: α = {a:.2f}·1" + (" (target)" if k == frames - 1 else ""))
+                for s in sers:
+                    s.insert_sleep(dt if k < frames - 1 else hold)
+                n += 1
+        else:
+            dt = every * model.opt.timestep * _frame_skip()
+            rng = np.random.default_rng([seed, 0])
+            hits = 0
+            for t in range(steps):
+                obs, _, term, trunc, info = env.step(loaded.act(obs, True, rng))  # type: ignore[union-attr]
+                hits += int(info["success"])
+                if t % every == every - 1:
+                    show(f"{robot}, α = {alpha:.2f}: step {t + 1}, success steps {hits}")
+                    for s in sers:
+                        s.insert_sleep(dt)
+                    n += 1
+                if term or trunc:
+                    break
+        viser_path = out / f"{stem}.viser"
+        viser_path.write_bytes(sers[0].serialize())
+        html_path = None
+        if html:
+            html_path = out / f"{stem}.html"
+            html_path.write_text(sers[1].as_html(), encoding="utf-8")
+        duration = (frames - 1) / fps + hold if kind == "sweep" else n * dt
+        return Recording(viser_path, html_path, n, float(duration))
+    finally:
+        server.stop()
+        env.close()
+
+
+def _frame_skip() -> int:
+    from herd_core.tasks import FRAME_SKIP
+
+    return int(FRAME_SKIP)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="herd record", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="door")
+    p.add_argument("--robot", default="sawyer")
+    p.add_argument("--kind", choices=KINDS, default="sweep")
+    p.add_argument("--out", type=Path, default=Path("static_scenes"), help="output folder")
+    p.add_argument("--stem", default=None, help="file name without suffix")
+    p.add_argument("--frames", type=int, default=40, help="sweep: robots from α=0 to 1")
+    p.add_argument("--fps", type=float, default=10.0, help="sweep: robots per second")
+    p.add_argument("--policy", type=Path, default=None, help="replay: policy file")
+    p.add_argument("--alpha", type=float, default=0.0, help="replay: the robot α·1")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=200, help="replay: env steps")
+    p.add_argument("--every", type=int, default=2, help="replay: record every n-th step")
+    p.add_argument("--max-faces", type=int, default=1500,
+                   help="decimate meshes above this many faces (0: keep all)")
+    p.add_argument("--no-html", action="store_true", help="write only the .viser file")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    rec = record(args.task, args.robot, args.out, kind=args.kind, frames=args.frames,
+                 fps=args.fps, policy=args.policy, alpha=args.alpha, seed=args.seed,
+                 steps=args.steps, every=args.every, max_faces=args.max_faces or None,
+                 stem=args.stem, html=not args.no_html)
+    for p in (rec.viser_path, rec.html_path):
+        if p is not None:
+            print(f"wrote {p} ({p.stat().st_size / 1e3:.0f} kB)")
+    print(f"{rec.frames} frames, {rec.duration:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

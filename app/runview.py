@@ -1,0 +1,112 @@
+"""A transfer run folder as the explorer shows it (read through ``herd_core.runs.RunDir``).
+
+Pure data: which robot each phase ended on, the α path per parameter group, the success
+curve over simulated episodes, each phase's Jacobian and policy file. No viser here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RunView:
+    path: Path
+    config: dict[str, Any]
+    phases: tuple[dict[str, Any], ...]
+    metrics: tuple[dict[str, Any], ...]
+    result: dict[str, Any] | None
+
+    # -- phases --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.phases)
+
+    def phase_alpha(self, i: int) -> np.ndarray:
+        """The robot of phase ``i``: where it ended (or its target while still training)."""
+        rec = self.phases[i]
+        for key in ("alpha_end", "target", "alpha_start"):
+            if rec.get(key) is not None:
+                return np.asarray(rec[key], dtype=np.float64)
+        raise ValueError(f"phase {i} of {self.path} records no α")
+
+    def phase_jacobian(self, i: int) -> np.ndarray | None:
+        j = self.phases[i].get("J")
+        return None if j is None else np.asarray(j, dtype=np.float64)
+
+    def phase_policy(self, i: int) -> Path | None:
+        """The policy that finished phase ``i`` (``phases/NNNN.npz``), if it was written."""
+        index = int(self.phases[i].get("phase", i))
+        p = self.path / "phases" / f"{index:04d}.npz"
+        return p if p.is_file() else None
+
+    # -- curves --------------------------------------------------------------------------------
+    def alpha_path(self, groups: dict[str, tuple[str, ...]], names: tuple[str, ...]
+                   ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """x = 0..P (the start, then the end of each phase) and the mean α of each group."""
+        if not self.phases:
+            return np.zeros(0), {g: np.zeros(0) for g in groups}
+        first = self.phases[0].get("alpha_start")
+        points = [np.asarray(first, dtype=np.float64) if first is not None
+                  else np.zeros(len(names))]
+        points += [self.phase_alpha(i) for i in range(len(self.phases))]
+        a = np.vstack(points)
+        index = {n: k for k, n in enumerate(names)}
+        return (np.arange(a.shape[0], dtype=np.float64),
+                {g: a[:, [index[n] for n in members]].mean(axis=1)
+                 for g, members in groups.items()})
+
+    def success_curve(self) -> tuple[np.ndarray, np.ndarray]:
+        """(cumulative simulated episodes, success rate) of every evaluation in metrics."""
+        rows = [(float(m.get("sim_episodes", 0)), float(m["success_rate"]))
+                for m in self.metrics if m.get("success_rate") is not None]
+        if not rows:
+            return np.zeros(0), np.zeros(0)
+        x, y = zip(*rows, strict=True)
+        return np.asarray(x), np.asarray(y)
+
+    # -- text ------------------------------------------------------------------------------------
+    def markdown(self) -> str:
+        c = self.config
+        episodes = self.metrics[-1].get("sim_episodes", 0) if self.metrics else 0
+        iters = self.metrics[-1].get("train_iters", 0) if self.metrics else 0
+        status = self.result.get("status") if self.result else "in progress or stopped"
+        return (f"**run** `{self.path.name}`: {c.get('method', '?')} on {c.get('task', '?')} / "
+                f"{c.get('robot', '?')}, {len(self.phases)} phases, {episodes} episodes, "
+                f"{iters} NPG iterations, {status}")
+
+    def phase_markdown(self, i: int) -> str:
+        rec = self.phases[i]
+        a = self.phase_alpha(i)
+        rate = rec.get("success_rate", rec.get("check_success_rate"))
+        parts = [f"**phase {rec.get('phase', i)}**: mean α = {a.mean():.3f}",
+                 "skipped (the policy already passed the check)" if rec.get("skipped") else
+                 f"{rec.get('train_iters_used', '?')} iterations",
+                 f"{rec.get('sim_episodes_used', '?')} episodes",
+                 f"success {rate:.0%}" if isinstance(rate, int | float) else "",
+                 "policy saved" if self.phase_policy(i) else "no policy file"]
+        return ", ".join(p for p in parts if p)
+
+
+def load_run(path: str | Path) -> RunView:
+    """Read a run folder without writing to it (a run may still be going on).
+
+    ``RunDir.open`` creates missing sub-folders and touches metrics.jsonl, so the checks it
+    makes are repeated here on a bare ``RunDir``; its readers do the rest.
+    """
+    from herd_core.runs import FORMAT, RunDir, read_json
+
+    run = RunDir(Path(path).expanduser())
+    if not run.config_path.is_file():
+        raise FileNotFoundError(f"{run.path} is not a herd run folder (no config.json)")
+    fmt = read_json(run.config_path).get("format")
+    if fmt != FORMAT:
+        raise ValueError(f"{run.config_path}: not a herd run (format {fmt!r})")
+    result_path = run.path / "result.json"
+    metrics = run.metrics() if run.metrics_path.is_file() else []
+    return RunView(path=run.path, config=run.config(), phases=tuple(run.phases()),
+                   metrics=tuple(metrics),
+                   result=read_json(result_path) if result_path.is_file() else None)

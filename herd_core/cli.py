@@ -1,0 +1,273 @@
+"""The ``herd`` command line: thin wrappers over :mod:`herd_core.transfer` and evaluation.
+
+Subcommands live in :data:`COMMANDS` (name → help, add_arguments, run); adding one (``export``,
+``view``) means adding an entry. Heavy modules (torch, the simulator) are imported inside the
+``run`` functions, so ``herd --help`` is instant and spawned sampler workers, which re-import
+the main module, do not pull torch in.
+
+    herd transfer --task door --robot sawyer --method deps --expert door-v0.pickle --out runs/d0
+    herd transfer ... --out runs/d0 --resume          # continue a killed or budget-limited run
+    herd eval --task door --robot sawyer --policy runs/d0/policy.npz --alpha 1 --episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import MISSING, fields
+from pathlib import Path
+from typing import Any
+
+# TransferConfig fields with their own flags (the rest become generic overrides)
+_DEDICATED = ("task", "robot", "method", "expert", "seed", "workers", "max_iters")
+
+
+class CLIError(Exception):
+    """A user error: printed as ``herd: error: ...`` with exit code 2, no traceback."""
+
+
+def _bool(text: str) -> bool:
+    low = text.strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
+
+def _int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _override_fields() -> list[tuple[str, Any]]:
+    from herd_core.transfer import TransferConfig
+
+    out = []
+    for f in fields(TransferConfig):
+        if f.name in _DEDICATED:
+            continue
+        default = f.default if f.default is not MISSING else None
+        out.append((f.name, default))
+    return out
+
+
+# -- transfer -----------------------------------------------------------------------------------
+def _transfer_arguments(p: argparse.ArgumentParser) -> None:
+    from herd_core.transfer import METHODS
+
+    p.add_argument("--task", required=True, help="door | hammer | relocate")
+    p.add_argument("--robot", required=True, help="sawyer | jaco")
+    p.add_argument("--method", required=True, choices=METHODS)
+    p.add_argument("--expert", type=Path, help="source policy (DAPG pickle or herd .npz); "
+                   "required for deps and revolver")
+    p.add_argument("--seed", type=int, help="default 0")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last checkpoint")
+    p.add_argument("--workers", type=int, help="sampler worker processes (default 2; 0: in-process)")
+    p.add_argument("--max-iters", type=int, help="stop after this many NPG iterations in total")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--torch-threads", type=int, default=1,
+                   help="threads of the NPG update (default 1: results depend on the thread "
+                   "count, and one thread degrades least on a busy machine)")
+    g = p.add_argument_group("config overrides (TransferConfig fields; defaults: paper table 5)")
+    for name, default in _override_fields():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(default, bool):
+            g.add_argument(flag, type=_bool, metavar="BOOL", help=f"default {default}")
+        elif isinstance(default, tuple):
+            g.add_argument(flag, type=_int_tuple, metavar="N,N",
+                           help=f"default {','.join(map(str, default))}")
+        elif isinstance(default, (int, float, str)):
+            g.add_argument(flag, type=type(default), help=f"default {default}")
+        else:
+            raise TypeError(f"no CLI type for TransferConfig.{name}")
+
+
+def _transfer_config(args: argparse.Namespace):
+    from herd_core.runs import RunDir
+    from herd_core.transfer import TransferConfig
+
+    overrides = {name: getattr(args, name) for name, _ in _override_fields()
+                 if getattr(args, name) is not None}
+    for name in ("seed", "workers", "max_iters"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    if args.expert is not None:
+        overrides["expert"] = str(args.expert)
+    if args.resume and (args.out / "config.json").is_file():
+        # The run's own settings are the base; flags given now must agree with them
+        # (transfer.run refuses any change other than the runtime fields).
+        saved = RunDir.open(args.out).config()
+        saved.pop("alpha_dim", None)
+        asked = {"task": args.task, "robot": args.robot, "method": args.method}
+        wrong = [f"{k}: run has {saved.get(k)!r}, asked for {v!r}" for k, v in asked.items()
+                 if saved.get(k) != v]
+        if wrong:
+            raise CLIError(f"{args.out} holds a different run; " + "; ".join(wrong))
+        base = TransferConfig.from_json(saved)
+        return base.replace(**overrides)
+    if args.method != "scratch":
+        if args.expert is None:
+            raise CLIError(f"--method {args.method} needs --expert PATH")
+        if not args.expert.is_file():
+            raise CLIError(f"expert policy not found: {args.expert}")
+    return TransferConfig(task=args.task, robot=args.robot, method=args.method, **overrides)
+
+
+class _Progress:
+    """tqdm bar over ‖α‖/‖1‖ with success rate, episodes and iterations as postfix."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.bar = None
+        self.last_success: float | None = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=1.0, unit="α", dynamic_ncols=True,
+                            bar_format="{l_bar}{bar}| {n:.3f}/1 [{elapsed}] {postfix}")
+
+    def __call__(self, record: dict) -> None:
+        if record.get("success_rate") is not None:
+            self.last_success = record["success_rate"]
+        if self.bar is None:
+            return
+        self.bar.n = min(1.0, float(record["alpha_progress"]))
+        succ = "-" if self.last_success is None else f"{self.last_success:.2f}"
+        self.bar.set_postfix_str(f"phase {record['phase']} {record['kind']} success {succ} "
+                                 f"episodes {record['sim_episodes']} iters {record['train_iters']}",
+                                 refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _transfer_run(args: argparse.Namespace) -> int:
+    from herd_core.transfer import run
+
+    try:
+        cfg = _transfer_config(args)
+    except ValueError as e:   # TransferConfig validation
+        raise CLIError(str(e)) from None
+    if args.torch_threads < 1:
+        raise CLIError("--torch-threads must be at least 1")
+    import torch
+
+    # A process-wide setting, made here at the entry point (library code never touches it).
+    torch.set_num_threads(args.torch_threads)
+    progress = _Progress(enabled=not args.no_progress and sys.stderr.isatty())
+    try:
+        result = run(cfg, args.out, resume=args.resume, progress=progress)
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        raise CLIError(str(e)) from None
+    finally:
+        progress.close()
+    print(json.dumps({"status": result.status, "run": str(result.run_dir),
+                      "alpha_progress": float(sum(result.alpha ** 2) ** 0.5 / len(result.alpha) ** 0.5),
+                      "success_rate": result.success_rate, "sim_episodes": result.sim_episodes,
+                      "env_steps": result.env_steps, "train_iters": result.train_iters,
+                      "phases": result.phases, "wall_time": round(result.wall_time, 1)}))
+    return 0
+
+
+# -- eval ---------------------------------------------------------------------------------------
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True)
+    p.add_argument("--robot", required=True)
+    p.add_argument("--policy", type=Path, required=True, help="DAPG pickle or herd .npz")
+    p.add_argument("--alpha", default="0",
+                   help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stochastic", action="store_true", help="sample actions (default: mean)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def parse_alpha(text: str, dim: int):
+    """α from the command line: a number a in [0, 1] (α = a·1) or a .json / .npy file."""
+    import numpy as np
+
+    path = Path(text)
+    if path.suffix in (".json", ".npy"):
+        if not path.is_file():
+            raise CLIError(f"alpha file not found: {path}")
+        if path.suffix == ".npy":
+            alpha = np.load(path, allow_pickle=False)
+        else:
+            data = json.loads(path.read_text())
+            # a bare list, or a record holding one (a phases/NNNN.json, a metrics line)
+            if isinstance(data, dict):
+                data = data.get("alpha", data.get("alpha_end"))
+            alpha = np.asarray(data, dtype=np.float64)
+    else:
+        try:
+            a = float(text)
+        except ValueError:
+            raise CLIError(f"--alpha must be a number in [0, 1] or a .json/.npy file, "
+                           f"got {text!r}") from None
+        alpha = np.full(dim, a)
+    alpha = np.asarray(alpha, dtype=np.float64).reshape(-1)
+    if alpha.shape != (dim,) or not np.isfinite(alpha).all() or (alpha < 0).any() \
+            or (alpha > 1).any():
+        raise CLIError(f"alpha must be {dim} numbers in [0, 1], got shape {alpha.shape}")
+    return alpha
+
+
+def _eval_run(args: argparse.Namespace) -> int:
+    from herd_core.evaluation import evaluate
+    from herd_core.transfer import alpha_dim, load_policy
+
+    if args.episodes < 1:
+        raise CLIError("--episodes must be at least 1")
+    try:
+        policy = load_policy(args.policy)
+        alpha = parse_alpha(args.alpha, alpha_dim(args.task, args.robot))
+        result = evaluate(policy, args.task, args.robot, alpha, episodes=args.episodes,
+                          seed=args.seed, deterministic=not args.stochastic)
+    except (ValueError, FileNotFoundError) as e:
+        raise CLIError(str(e)) from None
+    if args.json:
+        print(json.dumps({"success_rate": result.success_rate,
+                          "successes": result.successes.tolist(),
+                          "success_steps": result.success_steps.tolist(),
+                          "returns": result.returns.tolist(), "seeds": result.seeds.tolist()}))
+    else:
+        print(result)
+    return 0
+
+
+Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
+COMMANDS: dict[str, Command] = {
+    "transfer": ("transfer a policy from the source robot to a target robot",
+                 _transfer_arguments, _transfer_run),
+    "eval": ("success rate of a policy on one robot F(alpha)", _eval_arguments, _eval_run),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="herd", description=(__doc__ or "herd").splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_text, add_arguments, _) in COMMANDS.items():
+        add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command][2](args)
+    except CLIError as e:
+        print(f"herd: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,479 @@
+"""Explorer tests through viser's Python API (server on port 0) and its websocket protocol.
+
+Pure pieces (mesh morph, decimation, bars) run on inline models; the explorer itself runs
+the real door / Sawyer env once per module, with the job thread's sampler in-process and
+episodes a few steps long, so that a Jacobian or a training iteration takes about a second.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgspec
+import mujoco
+import numpy as np
+import pytest
+import viser
+import websockets.sync.client
+
+from app.explorer import Explorer, ExplorerConfig
+from app.morph import (
+    FieldMap,
+    MeshMorph,
+    collision_standins,
+    rigid_mesh_geoms,
+    step_angle,
+    summarize,
+)
+from app.plots import count_bars, signed_bars
+from app.scene import decimate_mesh
+from app.work import DepsSettings, TrainSettings
+from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding
+from herd_core.policy import GaussianMLPPolicy
+
+# -- pure pieces on an inline model --------------------------------------------------------------
+
+# A "finger" whose visual mesh rides on a collision capsule that the evolution thins and
+# shortens, a "gripper" part whose mesh grows with its box from nothing, and a rigid "arm"
+# link with a visual mesh and a group-0 collision capsule (robosuite's layout).
+_MORPH_XML = """
+<mujoco>
+  <asset>
+    <!-- an elongated box: its principal frame (MuJoCo's mesh geom frame) is axis-aligned -->
+    <mesh name="tet" vertex="-0.01 -0.012 -0.03  0.01 -0.012 -0.03  -0.01 0.012 -0.03
+                             0.01 0.012 -0.03  -0.01 -0.012 0.03  0.01 -0.012 0.03
+                             -0.01 0.012 0.03  0.01 0.012 0.03"/>
+  </asset>
+  <worldbody>
+    <geom name="table" type="box" size="0.3 0.3 0.02" pos="0 0 -0.1"/>
+    <body name="arm" pos="0 0 0.5">
+      <joint type="hinge"/>
+      <geom name="arm_vis" type="mesh" mesh="tet" group="1" contype="0" conaffinity="0"/>
+      <geom name="arm_col" type="capsule" size="0.03 0.1" group="0"/>
+      <body name="finger" pos="0 0 0.2">
+        <joint type="hinge"/>
+        <geom name="V_finger" type="mesh" mesh="tet" group="1" contype="0" conaffinity="0"/>
+        <geom name="C_finger" type="capsule" size="0.01 0.02" group="4"/>
+      </body>
+      <body name="grip" pos="0 0.05 0.2">
+        <joint type="slide"/>
+        <geom name="grip_vis" type="mesh" mesh="tet" group="1" contype="0" conaffinity="0"/>
+        <geom name="grip_col" type="box" size="1e-5 1e-5 2e-5" group="0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _morph_space() -> EvolutionSpace:
+    return EvolutionSpace("toy", [
+        EvolutionParameter("finger_length", "finger", "capsule half-length 1 → ε", "m", 0.02,
+                           2e-5, bindings=(FieldBinding("geom", "C_finger", "size", (1,),
+                                                        (0.02,), (2e-5,)),)),
+        EvolutionParameter("finger_shape", "finger", "capsule radius 1 → ε", "m", 0.01, 1e-5,
+                           bindings=(FieldBinding("geom", "C_finger", "size", (0,), (0.01,),
+                                                  (1e-5,)),)),
+        EvolutionParameter("grip_shape", "gripper", "box ε → full", "m", 2e-5, 0.02,
+                           bindings=(FieldBinding("geom", "grip_col", "size", (0, 1, 2),
+                                                  (1e-5, 1e-5, 2e-5), (0.01, 0.01, 0.02)),)),
+    ])
+
+
+def test_field_map_evaluates_bound_entries_only() -> None:
+    model = mujoco.MjModel.from_xml_string(_MORPH_XML)
+    fm = FieldMap(_morph_space(), model, "geom_size")
+    size = fm.at(np.array([1.0, 0.5, 1.0]), model.geom_size)
+    c = model.geom("C_finger").id
+    np.testing.assert_allclose(size[c, :2], [0.5 * 0.01 + 0.5 * 1e-5, 2e-5])
+    np.testing.assert_allclose(size[model.geom("grip_col").id], [0.01, 0.01, 0.02])
+    np.testing.assert_array_equal(size[model.geom("arm_col").id], model.geom_size[
+        model.geom("arm_col").id])  # unbound: untouched
+
+
+def test_mesh_morph_scales_meshes_with_their_collision_geometry() -> None:
+    model = mujoco.MjModel.from_xml_string(_MORPH_XML)
+    space = _morph_space()
+    morph = MeshMorph(model, space)
+    v, g, arm = (model.geom(n).id for n in ("V_finger", "grip_vis", "arm_vis"))
+    assert morph.scaled_geoms == {v, g}
+    fm = FieldMap(space, model, "geom_size")
+
+    def scale_at(alpha: list[float]) -> np.ndarray:
+        model.geom_size[:] = fm.at(np.asarray(alpha), model.geom_size)
+        return morph.scale(model)
+
+    s = scale_at([0.0, 0.0, 0.0])
+    np.testing.assert_allclose(s[v], 1.0)          # ADROIT's mesh is true at the source
+    assert np.all(s[g] < 2e-3)                     # the gripper's does not exist yet
+    np.testing.assert_array_equal(s[arm], 1.0)     # rigid
+    s = scale_at([1.0, 0.0, 1.0])                  # finger shortened, gripper grown
+    np.testing.assert_allclose(s[g], 1.0)
+    capsule_axis = np.argmax(s[v] < 0.99)          # only the capsule's axis shrank...
+    assert s[v][capsule_axis] == pytest.approx((2e-5 + 0.01) / (0.02 + 0.01), rel=1e-3)
+    assert np.sum(s[v] < 0.99) == 1                # ...the thickness stays
+    s = scale_at([0.0, 1.0, 0.5])                  # finger thinned, gripper half-way
+    assert np.sum(s[v] < 0.01) == 2
+    np.testing.assert_allclose(s[g], 0.5, rtol=2e-3)
+
+    assert collision_standins(model) == {model.geom("arm_col").id, model.geom("grip_col").id,
+                                         model.geom("C_finger").id}
+    assert model.geom("table").id not in collision_standins(model)  # a tree without meshes
+    assert rigid_mesh_geoms(model, space, morph.scaled_geoms) == {arm}
+
+
+def test_summary_and_step_angle() -> None:
+    space = _morph_space()
+    s = summarize(space, np.array([0.2, 0.0, 0.9]), top=2)
+    assert s.dim == 3 and s.distance == pytest.approx(np.linalg.norm([0.8, 1.0, 0.1]))
+    assert [row[0] for row in s.top] == ["grip_shape", "finger_length"]
+    assert "D = 3" in s.markdown() and "grip_shape" in s.markdown()
+    assert step_angle(np.ones(3), np.zeros(3)) == pytest.approx(0.0, abs=1e-6)
+    assert step_angle(np.array([1.0, -1.0, 0.0]), np.zeros(3)) == pytest.approx(90.0)
+    assert step_angle(np.ones(3), np.ones(3)) is None
+
+
+def test_decimate_mesh_keeps_the_budget() -> None:
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=4)  # 5120 faces
+    v, f, _ = decimate_mesh(mesh.vertices, mesh.faces, 400)
+    assert 50 < len(f) <= 400
+    assert f.max() < len(v)
+    assert np.all(np.abs(np.linalg.norm(v, axis=1) - 1.0) < 0.2)  # still a sphere
+
+
+def test_signed_bars_one_row_per_name() -> None:
+    content = signed_bars(["a", "b<c"], np.array([0.5, -1.0]), title="J",
+                          reference=np.array([0.1, 0.1]), reference_label="line")
+    assert count_bars(content) == 2 and "b&lt;c" in content
+    with pytest.raises(ValueError):
+        signed_bars(["a"], np.zeros(2), title="x")
+
+
+# -- the explorer ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def explorer() -> Iterator[Explorer]:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    config = ExplorerConfig(
+        sampler_workers=0, envs_per_worker=1,
+        deps=DepsSettings(n_perturbations=None, horizon=3),
+        train=TrainSettings(iterations=2, batch_episodes=2, eval_episodes=1, horizon=4))
+    ex = Explorer(server, config, owns_server=True).start()
+    yield ex
+    ex.stop()
+
+
+@pytest.fixture
+def ex(explorer: Explorer) -> Explorer:
+    """The shared explorer, back at the source robot with no policy."""
+    explorer.settle()
+    explorer.call(lambda: explorer.set_all(0.0))
+    explorer.call(lambda: explorer.replay.set_policy(None, "no policy (zero actions)"))
+    explorer.settle()
+    return explorer
+
+
+def _node_scale(ex: Explorer, geom: str) -> np.ndarray:
+    node = ex.scene.node(ex.env.model.geom(geom).id)
+    assert node.index is not None
+    return np.array(node.handle.batched_scales[node.index])
+
+
+def test_slider_changes_the_right_node_and_alpha(ex: Explorer) -> None:
+    names = ex.space.names
+    i = names.index("ff_proximal_length")
+    before = _node_scale(ex, "V_ffproximal")
+    other = _node_scale(ex, "V_mfproximal")
+    ex.sliders["ff_proximal_length"].value = 0.8  # as a browser event would
+    ex.settle()
+    assert ex.env.alpha[i] == pytest.approx(0.8)
+    assert np.count_nonzero(ex.env.alpha) == 1
+    after = _node_scale(ex, "V_ffproximal")
+    assert np.min(after) < 0.6 < np.max(after)  # shortened along one axis only
+    np.testing.assert_allclose(after, ex.morph.scale(ex.env.model)[
+        ex.env.model.geom("V_ffproximal").id], rtol=1e-6)
+    np.testing.assert_array_equal(_node_scale(ex, "V_mfproximal"), other)
+    assert not np.allclose(before, after)
+
+    # A primitive shape parameter resizes its node to the geom's new size, no mesh re-sent.
+    node = ex.scene.node(ex.env.model.geom("V_thbase").id)
+    vertices = np.array(node.handle.vertices)
+    ex.sliders["th_shape"].value = 0.5
+    ex.settle()
+    np.testing.assert_allclose(_node_scale(ex, "V_thbase"),
+                               ex.env.model.geom_size[ex.env.model.geom("V_thbase").id],
+                               rtol=1e-6)
+    np.testing.assert_array_equal(node.handle.vertices, vertices)
+    assert "ff_proximal_length" in ex.summary_md.content  # most evolved parameter listed
+
+
+def test_progress_slider_and_buttons_set_every_entry(ex: Explorer) -> None:
+    ex.progress_slider.value = 0.35
+    ex.settle()
+    np.testing.assert_allclose(ex.env.alpha, 0.35)
+    assert all(s.value == pytest.approx(0.35) for s in ex.sliders.values())
+    assert f"‖1−α‖ = {np.sqrt(ex.space.dim) * 0.65:.3f}" in ex.summary_md.content
+    ex.target_button.value = True
+    ex.settle()
+    np.testing.assert_array_equal(ex.env.alpha, 1.0)
+    # At the target the gripper is full size and the ADROIT fingers have vanished.
+    np.testing.assert_allclose(_node_scale(ex, "gripper0_r_finger"), 1.0)
+    assert np.max(_node_scale(ex, "V_ffdistal")) < 0.01
+    ex.source_button.value = True
+    ex.settle()
+    np.testing.assert_array_equal(ex.env.alpha, 0.0)
+    assert ex.progress_slider.value == 0.0
+
+
+def test_jacobian_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
+    ex.progress_slider.value = 0.2
+    ex.settle()
+    ex.jacobian_button.value = True
+    assert ex.wait_for_jobs()
+    assert ex.job_bar.value == 100.0
+    assert count_bars(ex.jacobian_bars.content) == ex.space.dim
+    assert count_bars(ex.step_bars.content) == ex.space.dim
+    assert "angle to the straight line" in ex.deps_md.content
+    assert not ex.step_button.disabled
+    expected = ex._jacobian.next_alpha  # noqa: SLF001 (the step the page proposes)
+    ex.step_button.value = True
+    ex.settle()
+    np.testing.assert_allclose(ex.env.alpha, expected)
+    assert np.linalg.norm(ex.env.alpha - 0.2) == pytest.approx(ex.config.deps.xi, rel=1e-6)
+    assert ex.step_button.disabled  # the estimate belongs to the old robot
+
+
+def test_bad_policy_file_shows_an_error_and_keeps_running(ex: Explorer, tmp_path: Path) -> None:
+    for name, content in (("bad.npz", b"not a zip"), ("bad.pickle", b"\x80\x04garbage"),
+                          ("missing.npz", None)):
+        path = tmp_path / name
+        if content is not None:
+            path.write_bytes(content)
+        ex.policy_path.value = str(path)
+        ex.load_policy_button.value = True
+        ex.settle()
+        assert "Policy not loaded" in ex.policy_md.content, name
+        assert str(path) in ex.policy_md.content
+    steps = ex.viewer.step_count
+    time.sleep(0.3)
+    assert ex.viewer.running and ex.viewer.step_count > steps
+    assert ex.replay.policy is None  # still replaying what it had
+
+
+def test_policy_with_wrong_observation_size_gets_a_clear_message(ex: Explorer,
+                                                                 tmp_path: Path) -> None:
+    path = tmp_path / "relocate_like.npz"
+    GaussianMLPPolicy.random(30, 28).save(path)  # relocate/hammer-sized observations
+    ex.policy_path.value = str(path)
+    ex.load_policy_button.value = True
+    ex.settle()
+    text = ex.policy_md.content
+    assert "observations of size 30" in text and f"gives {ex.replay.obs_dim}" in text
+    assert "Load a policy trained on this task" in text
+
+
+def test_good_policy_replays_and_survives_slider_moves(ex: Explorer, tmp_path: Path) -> None:
+    path = tmp_path / "good.npz"
+    GaussianMLPPolicy.random(ex.replay.obs_dim, ex.replay.act_dim, seed=3).save(path)
+    ex.policy_path.value = str(path)
+    ex.load_policy_button.value = True
+    ex.settle()
+    assert "replaying **good.npz**" in ex.policy_md.content
+    t0 = ex.call(lambda: ex.replay.t)
+    ex.deterministic_box.value = False
+    for a in np.linspace(0.0, 0.5, 6):  # the robot changes under the running policy
+        ex.progress_slider.value = float(a)
+        time.sleep(0.05)
+    ex.settle()
+    assert ex.call(lambda: ex.replay.t) != t0 and not ex.replay.deterministic
+    assert ex.viewer.running and not ex.viewer.paused
+    ex.new_episode_button.value = True
+    ex.settle()
+    assert ex.call(lambda: ex.replay.t) < 20
+    ex.deterministic_box.value = True
+
+
+class _ProtocolClient:
+    """A browser stand-in on viser's websocket: counts as a client, sends GUI updates."""
+
+    def __init__(self, port: int) -> None:
+        self.ws = websockets.sync.client.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None, open_timeout=10)
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+        # A connection is a client only after its first camera message.
+        self.send({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0),
+                   "position": (1.0, 1.0, 1.0), "fov": 1.0, "near": 0.01, "far": 100.0,
+                   "image_height": 480, "image_width": 640, "look_at": (0.0, 0.0, 0.0),
+                   "up_direction": (0.0, 0.0, 1.0)})
+
+    def _drain(self) -> None:  # read everything the server sends, so it never backs up
+        while not self._stop.is_set():
+            try:
+                self.ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except Exception:
+                return
+
+    def send(self, message: dict) -> None:
+        self.ws.send(msgspec.msgpack.encode(message))
+
+    def set_value(self, handle: viser.GuiSliderHandle, value: float) -> None:
+        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,  # noqa: SLF001
+                   "updates": {"value": value}})
+
+    def close(self) -> None:
+        self._stop.set()
+        self.ws.close()
+        self._reader.join(2.0)
+
+
+def test_rapid_slider_events_from_two_clients_stay_consistent(ex: Explorer) -> None:
+    port = ex.server.get_port()
+    clients = [_ProtocolClient(port), _ProtocolClient(port)]
+    try:
+        deadline = time.perf_counter() + 10.0
+        while len(ex.server.get_clients()) < 2 and time.perf_counter() < deadline:
+            time.sleep(0.05)
+        assert len(ex.server.get_clients()) == 2
+        names = list(ex.sliders)
+        rng = np.random.default_rng(0)
+        steps_before = ex.viewer.step_count
+        for k in range(300):  # both tabs drag, overlapping the same sliders
+            c = clients[k % 2]
+            name = names[int(rng.integers(0, 6))]
+            c.set_value(ex.sliders[name], float(np.round(rng.uniform(), 2)))
+            if k == 150:
+                c.set_value(ex.progress_slider, 0.4)
+        # A connection's messages are handled in order: once each client's sentinel (a
+        # text box without callbacks) shows, every slider value it sent has been set.
+        sentinels = (ex.policy_path, ex.run_path)
+        for i, (c, box) in enumerate(zip(clients, sentinels, strict=True)):
+            c.send({"type": "GuiUpdateMessage", "uuid": box._impl.uuid,  # noqa: SLF001
+                    "updates": {"value": f"sentinel {i}"}})
+        deadline = time.perf_counter() + 20.0
+        while any(box.value != f"sentinel {i}" for i, box in enumerate(sentinels)):
+            assert time.perf_counter() < deadline, "the server did not handle the burst"
+            time.sleep(0.05)
+        time.sleep(0.3)  # slider callbacks still running in viser's pool enqueue now
+        ex.settle()
+        sliders = np.array([ex.sliders[n].value for n in ex.space.names])
+        np.testing.assert_allclose(ex.env.alpha, sliders)
+        np.testing.assert_allclose(ex.alpha_target, sliders)
+        # The scene shows this robot: every mesh node has the scale the model implies.
+        scale = ex.morph.scale(ex.env.model)
+        for g in sorted(ex.morph.scaled_geoms):
+            node = ex.scene.node(g)
+            expected = scale[g] if ex.scene.is_shown(g) else np.zeros(3)
+            np.testing.assert_allclose(node.handle.batched_scales[node.index], expected,
+                                       rtol=1e-5, atol=1e-7)
+        assert ex.viewer.running and ex.viewer.step_count > steps_before
+    finally:
+        for c in clients:
+            c.close()
+        ex.policy_path.value = ex.run_path.value = ""
+
+
+def _write_run(path: Path, dim: int, obs_dim: int, act_dim: int) -> None:
+    from herd_core.runs import RunDir
+
+    run = RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps",
+                               "alpha_dim": dim})
+    alpha = np.zeros(dim)
+    rng = np.random.default_rng(1)
+    episodes = 0
+    for phase in range(3):
+        end = np.clip(alpha + 0.1 + 0.05 * rng.uniform(size=dim), 0.0, 1.0)
+        episodes += 40
+        run.write_phase(phase, {"phase": phase, "method": "deps", "alpha_start": alpha.tolist(),
+                                "l": (end - alpha).tolist(), "target": end.tolist(),
+                                "J": rng.normal(size=dim).tolist(), "status": "done",
+                                "alpha_end": end.tolist(), "train_iters_used": 2,
+                                "sim_episodes_used": 40, "success_rate": 0.7},
+                        policy=GaussianMLPPolicy.random(obs_dim, act_dim, seed=phase))
+        run.append_metric({"step": phase, "kind": "train", "phase": phase,
+                           "success_rate": 0.5 + 0.1 * phase, "sim_episodes": episodes})
+        alpha = end
+
+
+def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Path) -> None:
+    _write_run(tmp_path / "run", ex.space.dim, ex.replay.obs_dim, ex.replay.act_dim)
+    ex.run_path.value = str(tmp_path / "nowhere")
+    ex.load_run_button.value = True
+    ex.settle()
+    assert "Run not loaded" in ex.run_md.content
+    ex.run_path.value = str(tmp_path / "run")
+    ex.load_run_button.value = True
+    ex.settle()
+    assert ex.run is not None and "3 phases" in ex.run_md.content
+    assert ex.alpha_plot is not None
+    assert len(ex.alpha_plot.data) == 1 + len(ex.space.groups)  # x + one series per group
+    assert len(ex.alpha_plot.data[0]) == 4                        # start + 3 phase ends
+    assert list(ex.run_success_plot.data[1]) == pytest.approx([0.5, 0.6, 0.7])
+    assert not ex.snap_button.disabled
+    ex.phase_slider.value = 1  # the scrubber: phase 1's robot and policy
+    ex.settle()
+    np.testing.assert_allclose(ex.env.alpha, ex.run.phase_alpha(1))
+    assert "phase 1" in ex.replay.label and count_bars(ex.phase_bars.content) == ex.space.dim
+    ex.source_button.value = True
+    ex.settle()
+    ex.snap_button.value = True
+    ex.settle()
+    np.testing.assert_allclose(ex.env.alpha, ex.run.phase_alpha(1))
+
+
+def test_train_k_iterations_draws_the_success_curve(ex: Explorer) -> None:
+    ex.progress_slider.value = 0.1
+    ex.settle()
+    ex.k_number.value = 2
+    ex.train_button.value = True
+    assert ex.wait_for_jobs(timeout=180.0)
+    assert "done: 2 iterations" in ex.train_md.content, ex.train_md.content
+    x = ex.success_plot.data[0]
+    assert list(x) == [1.0, 2.0]
+    assert "trained 2 its" in ex.replay.label
+
+
+def test_serve_explorer_on_port_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    from app.explorer import serve_explorer
+
+    ex = serve_explorer(ExplorerConfig(sampler_workers=0), port=0)
+    try:
+        assert ex.viewer.running
+        assert f"http://127.0.0.1:{ex.server.get_port()}" in capsys.readouterr().out
+        np.testing.assert_array_equal(ex.env.alpha, 0.0)  # the default: Sawyer at α = 0
+        assert ex.config.task == "door" and ex.config.robot == "sawyer"
+    finally:
+        ex.stop()
+    assert not ex.viewer.running
+
+
+def test_cli_flags() -> None:
+    from app.cli import build_view_parser
+
+    args = build_view_parser().parse_args([])
+    assert (args.task, args.robot, args.host, args.port, args.policy, args.run, args.xml) == \
+        ("door", "sawyer", "127.0.0.1", 8080, None, None, None)
+    args = build_view_parser().parse_args(["--robot", "jaco", "--run", "r", "--port", "0"])
+    assert args.robot == "jaco" and args.run == Path("r") and args.port == 0
+
+
+def test_record_writes_a_small_sweep(tmp_path: Path) -> None:
+    from app.record import record
+
+    rec = record("door", "sawyer", tmp_path, frames=3, fps=5.0, max_faces=300, stem="s")
+    assert rec.viser_path.stat().st_size > 10_000 and rec.frames == 3
+    assert rec.html_path is not None
+    page = rec.html_path.read_text(encoding="utf-8")
+    assert page.lstrip().lower().startswith("<!doctype html") or "<html" in page[:2000].lower()
+    with pytest.raises(ValueError, match="needs a policy"):
+        record("door", "sawyer", tmp_path, kind="replay")

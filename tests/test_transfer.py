@@ -1,0 +1,359 @@
+"""The transfer loop: config validation, the Algorithm 1 branches (on a synthetic sampler),
+tiny real runs on door/sawyer, exact accounting, resume after a kill, and the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from herd_core.cli import main as cli_main
+from herd_core.policy import GaussianMLPPolicy
+from herd_core.runs import RunDir
+from herd_core.sampler import Batch, Trajectory
+from herd_core.transfer import TransferConfig, run
+
+D, OBS, ACT = 40, 39, 28  # door / sawyer
+TIMING = ("wall_time", "sample_time", "update_time")
+REPO = Path(__file__).resolve().parent.parent
+
+
+class FakeSampler:
+    """Synthetic episodes, a pure function of (robot, seed): success with probability 0.75
+    (so evaluations pass or fail by chance, deterministically), return growing with sum(α)
+    (so the Jacobian points at the target). Counts what it simulates."""
+
+    obs_dim, act_dim, alpha_dim = OBS, ACT, D
+
+    def __init__(self) -> None:
+        self.episodes = self.env_steps = 0
+        self.closed = False
+
+    def sample(self, policy, alphas, seeds, deterministic=False, reward="sparse", *,
+               horizon=200) -> Batch:
+        alphas = np.asarray(alphas, dtype=float)
+        assert alphas.shape[1] == D and (alphas >= 0).all() and (alphas <= 1).all()
+        paths = []
+        for a, s in zip(alphas, seeds, strict=True):
+            rng = np.random.default_rng([int(s)])
+            obs = rng.standard_normal((horizon, OBS))
+            act = policy.mean(obs)
+            if not deterministic:
+                act = act + np.exp(policy.log_std) * np.random.default_rng([1, int(s)]).standard_normal(act.shape)
+            hit = rng.uniform() < 0.75
+            success = np.zeros(horizon, bool)
+            success[:26 if hit else 0] = True
+            rew = np.where(success, 10.0, -0.1) + 0.01 * a.sum()
+            paths.append(Trajectory(obs=obs, act=act, rewards=rew, sparse_rewards=rew,
+                                    dense_rewards=rew, success=success,
+                                    last_obs=rng.standard_normal(OBS), terminated=False,
+                                    alpha=a, seed=int(s)))
+        self.episodes += len(paths)
+        self.env_steps += horizon * len(paths)
+        return Batch(paths=paths, episodes=len(paths), env_steps=horizon * len(paths))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@pytest.fixture
+def npz_expert(tmp_path) -> Path:
+    path = tmp_path / "expert.npz"
+    GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0).save(path)
+    return path
+
+
+@pytest.fixture
+def dapg_expert() -> Path:
+    from herd_core.assets import dapg_policy_path
+
+    path = dapg_policy_path("door")
+    if path is None:
+        pytest.skip("DAPG door expert not found (shared data)")
+    return path
+
+
+def _fake_cfg(expert, method="deps", **kw) -> TransferConfig:
+    base = dict(method=method, expert=str(expert), xi=0.3, n_perturbations=D, horizon=30,
+                batch_episodes=2, eval_episodes=24, eval_every=1, workers=0)
+    return TransferConfig(**(base | kw))
+
+
+def _no_timing(records):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in records]
+
+
+def _refuse(_cfg):
+    raise AssertionError("the sampler must not be started")
+
+
+# -- validation ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("changes, match", [
+    (dict(xi=0.0), "xi"), (dict(xi=-0.03), "xi"), (dict(q=0.0), "q must"), (dict(q=1.2), "q must"),
+    (dict(method="sideways"), "unknown method"), (dict(lambda1=1.0), "lambda1"),
+    (dict(batch_episodes=0), "batch_episodes"), (dict(horizon=201), "horizon"),
+    (dict(reward="shaped"), "reward"), (dict(method="deps", expert=None), "expert"),
+])
+def test_config_validation(changes, match):
+    with pytest.raises(ValueError, match=match):
+        TransferConfig(**({"expert": "x.npz"} | changes))
+
+
+def test_defaults_are_the_papers():
+    c = TransferConfig(expert="x.npz")
+    assert (c.xi, c.n_perturbations, c.lam, c.lambda1, c.q) == (0.03, 72, 1.0, 0.995, 0.667)
+    assert (c.batch_episodes, c.horizon, c.step_size, c.gamma, c.gae_lambda) == \
+        (12, 200, 1e-4, 0.995, 0.97)
+    assert (c.target_success, c.eval_episodes, c.policy_hidden, c.value_hidden) == \
+        (0.8, 24, (32, 32), (32, 32))
+    assert TransferConfig.from_json(json.loads(json.dumps(c.to_json()))) == c
+
+
+def test_errors_before_any_simulation(tmp_path, npz_expert):
+    with pytest.raises(ValueError, match="n_perturbations = 39 < D = 40"):
+        run(_fake_cfg(npz_expert, n_perturbations=39), tmp_path / "a", sampler_factory=_refuse)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        run(_fake_cfg(tmp_path / "missing.pickle"), tmp_path / "b", sampler_factory=_refuse)
+    assert not (tmp_path / "b").exists()
+    # n < D is fine for methods that estimate no Jacobian
+    run(_fake_cfg(npz_expert, method="revolver", n_perturbations=1, max_iters=0),
+        sampler_factory=lambda c: FakeSampler())
+
+
+# -- the algorithm, on the synthetic sampler ----------------------------------------------------
+def test_deps_follows_algorithm_1(tmp_path, npz_expert):
+    fake = FakeSampler()
+    res = run(_fake_cfg(npz_expert, max_iters=200), tmp_path / "r", sampler_factory=lambda c: fake)
+    assert res.status == "done" and fake.closed
+    np.testing.assert_array_equal(res.alpha, np.ones(D))
+    runs = RunDir(tmp_path / "r")
+    metrics, phases = runs.metrics(), runs.phases()
+    kinds = [m["kind"] for m in metrics]
+    assert kinds[0] == "check"
+    assert "jacobian" in kinds and "train" in kinds and kinds[-1] in ("final_check", "final_train")
+    skipped = [p for p in phases if p.get("skipped")]
+    trained = [p for p in phases if p.get("J") is not None]
+    assert skipped and trained, "both branches of line 5 were taken"
+    for p in trained:
+        # l = J/|J| + λ(1-α)/|1-α|, rescaled to ξ (or the exact landing step on 1)
+        a0, step, J = np.array(p["alpha_start"]), np.array(p["l"]), np.array(p["J"])
+        if np.linalg.norm(1 - a0) > 0.3:
+            d = J / np.linalg.norm(J) + (1 - a0) / np.linalg.norm(1 - a0)
+            np.testing.assert_allclose(step, d / np.linalg.norm(d) * 0.3, atol=1e-12)
+        np.testing.assert_allclose(p["alpha_end"], np.clip(a0 + step, 0, 1), atol=1e-12)
+        assert len(p["jacobian_rho"]) == D + 1 and p["train_iters_used"] >= 1
+    for a, b in zip(phases, phases[1:], strict=False):
+        assert a["alpha_end"] == b["alpha_start"]
+    # exact accounting: the loop's counters are the sampler's
+    assert (res.sim_episodes, res.env_steps) == (fake.episodes, fake.env_steps)
+    assert metrics[-1]["sim_episodes"] == res.sim_episodes
+    assert res.train_iters == sum(k in ("train", "final_train") for k in kinds)
+    assert res.steps == len(metrics)
+    n_eval = sum(m["success_rate"] is not None for m in metrics)
+    assert res.evaluations == n_eval
+    assert json.loads((tmp_path / "r" / "result.json").read_text())["status"] == "done"
+    assert GaussianMLPPolicy.load(tmp_path / "r" / "policy.npz").obs_dim == OBS
+
+
+def test_revolver_steps_uniformly(npz_expert):
+    fake = FakeSampler()
+    res = run(_fake_cfg(npz_expert, method="revolver", xi=0.25, max_iters=300), None,
+              sampler_factory=lambda c: fake)
+    assert res.status == "done"
+    assert res.phases == 4 + 1  # a = 0.25, 0.5, 0.75, 1, then the final phase at 1
+    assert res.train_iters >= 4
+    assert (res.sim_episodes, res.env_steps) == (fake.episodes, fake.env_steps)
+
+
+def test_scratch_trains_on_the_target(tmp_path):
+    seen = []
+
+    class Spy(FakeSampler):
+        def sample(self, policy, alphas, *a, **kw):
+            seen.append(np.asarray(alphas))
+            return super().sample(policy, alphas, *a, **kw)
+
+    res = run(TransferConfig(method="scratch", horizon=10, batch_episodes=2, eval_every=1,
+                             max_iters=5, workers=0), tmp_path / "s", sampler_factory=lambda c: Spy())
+    assert res.train_iters >= 1
+    assert all((a == 1).all() for a in seen)
+
+
+def test_resume_equals_uninterrupted(tmp_path, npz_expert, monkeypatch):
+    cfg = _fake_cfg(npz_expert, max_iters=12)
+    full = run(cfg, tmp_path / "full", sampler_factory=lambda c: FakeSampler())
+    ref = _no_timing(RunDir(tmp_path / "full").metrics())
+    # 1) a budget-limited run, extended
+    run(cfg.replace(max_iters=5), tmp_path / "ext", sampler_factory=lambda c: FakeSampler())
+    run(cfg, tmp_path / "ext", resume=True, sampler_factory=lambda c: FakeSampler())
+    assert _no_timing(RunDir(tmp_path / "ext").metrics()) == ref
+    # 2) a crash between a step's metrics line and its commit: the line is dropped and redone
+    calls = {"n": 0}
+    original = RunDir.save_checkpoint
+
+    def flaky(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise KeyboardInterrupt("killed")
+        return original(self, *a, **kw)
+
+    monkeypatch.setattr(RunDir, "save_checkpoint", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, tmp_path / "crash", sampler_factory=lambda c: FakeSampler())
+    monkeypatch.setattr(RunDir, "save_checkpoint", original)
+    assert len(RunDir(tmp_path / "crash").metrics()) == 7   # one uncommitted line
+    res = run(cfg, tmp_path / "crash", resume=True, sampler_factory=lambda c: FakeSampler())
+    assert _no_timing(RunDir(tmp_path / "crash").metrics()) == ref
+    assert (res.sim_episodes, res.env_steps, res.train_iters) == \
+        (full.sim_episodes, full.env_steps, full.train_iters)
+
+
+def test_resume_refuses_another_run(tmp_path, npz_expert):
+    run(_fake_cfg(npz_expert, max_iters=1), tmp_path / "r", sampler_factory=lambda c: FakeSampler())
+    for change in (dict(method="revolver"), dict(task="hammer"), dict(robot="jaco"),
+                   dict(seed=5), dict(xi=0.1)):
+        with pytest.raises(ValueError, match="different"):
+            run(_fake_cfg(npz_expert, max_iters=1).replace(**change), tmp_path / "r",
+                resume=True, sampler_factory=_refuse)
+    with pytest.raises(FileExistsError):
+        run(_fake_cfg(npz_expert), tmp_path / "r", sampler_factory=_refuse)
+
+
+# -- real simulation: tiny runs on door / sawyer ------------------------------------------------
+def _tiny(expert, method, **kw) -> TransferConfig:
+    base = dict(method=method, expert=str(expert), horizon=20, batch_episodes=2,
+                n_perturbations=D, eval_episodes=2, max_iters=2, workers=0, envs_per_worker=2)
+    return TransferConfig(**(base | kw))
+
+
+@pytest.mark.parametrize("method", ["revolver", "deps"])
+def test_tiny_real_run(tmp_path, dapg_expert, method):
+    res = run(_tiny(dapg_expert, method), tmp_path / method)
+    metrics = RunDir(tmp_path / method).metrics()
+    assert res.status == "max_iters" and res.train_iters == 2
+    assert res.env_steps == 20 * res.sim_episodes       # every episode runs the full horizon
+    expected = 2 * 2 + 2 * res.evaluations + (D + 1) * sum(m["kind"] == "jacobian" for m in metrics)
+    assert res.sim_episodes == expected == metrics[-1]["sim_episodes"]
+    cfg = json.loads((tmp_path / method / "config.json").read_text())
+    assert cfg["method"] == method and cfg["alpha_dim"] == D and cfg["xi"] == 0.03
+
+
+_DRIVER = textwrap.dedent("""
+    import json, sys, warnings
+    warnings.filterwarnings("ignore")
+    import torch
+    torch.set_num_threads(1)   # same thread count in every process: same floating point
+    from herd_core.sampler import Sampler
+    from herd_core.transfer import TransferConfig, run
+
+    def factory(cfg):
+        s = Sampler(cfg.task, cfg.robot, workers=cfg.workers, seed=cfg.seed, envs_per_worker=2)
+        with open(sys.argv[3], "a") as f:
+            f.write(" ".join(str(p.pid) for p in s._procs) + "\\n")
+        return s
+
+    if __name__ == "__main__":
+        cfg = TransferConfig.from_json(json.loads(sys.argv[1]))
+        run(cfg, sys.argv[2], resume=True, sampler_factory=factory)
+""")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    state = Path(f"/proc/{pid}/stat").read_text().split()[2] if Path(f"/proc/{pid}").exists() else "X"
+    return state not in ("Z", "X")
+
+
+def test_resume_after_sigkill(tmp_path, dapg_expert):
+    """Kill -9 a real run mid-way, resume it: metrics.jsonl equals an uninterrupted run's."""
+    driver = tmp_path / "driver.py"
+    driver.write_text(_DRIVER)
+    cfg = _tiny(dapg_expert, "deps", horizon=10, max_iters=6, eval_every=2)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+
+    def launch(out, pids, workers):
+        # workers is a runtime setting: the killed run has a worker process (to check that
+        # it dies with its parent), the others run in-process, which is quicker to start
+        args = [json.dumps(cfg.replace(workers=workers).to_json()), str(out), str(pids)]
+        return subprocess.Popen([sys.executable, str(driver), *args], env=env, cwd=tmp_path,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    t0 = time.monotonic()
+    ref = launch(tmp_path / "ref", tmp_path / "ref.pids", 0)
+    victim = launch(tmp_path / "cut", tmp_path / "cut.pids", 1)
+    metrics = tmp_path / "cut" / "metrics.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and victim.poll() is None:
+        if metrics.exists() and metrics.read_bytes().count(b"\n") >= 3:
+            break
+        time.sleep(0.005)
+    assert victim.poll() is None, "the run finished before it could be killed"
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    assert not (tmp_path / "cut" / "result.json").exists()
+    workers = [int(p) for p in (tmp_path / "cut.pids").read_text().split()]
+    deadline = time.monotonic() + 15
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in workers), "sampler workers outlived their parent"
+    t1 = time.monotonic()
+    resumed = launch(tmp_path / "cut", tmp_path / "cut.pids", 0)
+    assert resumed.wait(180) == 0, resumed.stderr.read().decode()
+    assert ref.wait(180) == 0, ref.stderr.read().decode()
+    a = _no_timing(RunDir(tmp_path / "ref").metrics())
+    b = _no_timing(RunDir(tmp_path / "cut").metrics())
+    assert len(a) >= 6 and a == b
+    print(f"kill after {t1 - t0:.1f} s, total {time.monotonic() - t0:.1f} s")
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def test_cli_errors_before_simulating(tmp_path, capsys):
+    rc = cli_main(["transfer", "--task", "door", "--robot", "sawyer", "--method", "deps",
+                   "--expert", str(tmp_path / "nope.pickle"), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "expert policy not found" in capsys.readouterr().err
+    rc = cli_main(["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
+                   "--out", str(tmp_path / "o")])
+    assert rc == 2 and "needs --expert" in capsys.readouterr().err
+    rc = cli_main(["transfer", "--task", "door", "--robot", "sawyer", "--method", "scratch",
+                   "--q", "1.5", "--out", str(tmp_path / "o")])
+    assert rc == 2 and "q must" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
+    out = tmp_path / "run"
+    args = ["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
+            "--expert", str(dapg_expert), "--out", str(out), "--workers", "0",
+            "--horizon", "10", "--batch-episodes", "2", "--eval-episodes", "1", "--no-progress"]
+    assert cli_main(args + ["--max-iters", "1"]) == 0
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert first["status"] == "max_iters" and first["train_iters"] == 1
+    # resume: the run's own settings come back; only the budget changes
+    assert cli_main(["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
+                     "--out", str(out), "--resume", "--workers", "0", "--max-iters", "2",
+                     "--no-progress"]) == 0
+    second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert second["train_iters"] == 2 and len(RunDir(out).metrics()) == 2
+    assert cli_main(["transfer", "--task", "door", "--robot", "sawyer", "--method", "deps",
+                     "--out", str(out), "--resume"]) == 2
+    assert "different run" in capsys.readouterr().err
+    np.save(tmp_path / "a.npy", np.full(D, 0.5))
+    for alpha in ("0", "0.5", str(tmp_path / "a.npy")):
+        assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
+                         str(out / "checkpoint" / next(p.name for p in (out / "checkpoint").glob("policy-*"))),
+                         "--alpha", alpha, "--episodes", "1", "--json"]) == 0
+        res = json.loads(capsys.readouterr().out)
+        assert len(res["successes"]) == 1
+    assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
+                     str(dapg_expert), "--alpha", "2", "--episodes", "1"]) == 2
