@@ -651,7 +651,7 @@ class Explorer:
             return  # not an ADROIT assembly: keep the viewer's whole-model view
         # From the side and above, away from the arm's base, which would fill the view.
         self.server.initial_camera.look_at = tuple(target)
-        self.server.initial_camera.position = tuple(target + np.array([0.75, 0.25, 0.45]))
+        self.server.initial_camera.position = tuple(target + np.array([0.4, 0.12, 0.22]))
 
 
 def serve_explorer(config: ExplorerConfig | None = None, *, host: str = "127.0.0.1",

@@ -41,14 +41,14 @@ class Recording:
 def _camera(server: viser.ViserServer, env) -> np.ndarray:
     palm = np.asarray(env.data.xpos[env.model.body("palm").id], dtype=np.float64)
     server.initial_camera.look_at = tuple(palm)
-    server.initial_camera.position = tuple(palm + np.array([0.75, 0.25, 0.45]))
+    server.initial_camera.position = tuple(palm + np.array([0.4, 0.12, 0.22]))
     return palm
 
 
 def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "static_scenes", *,
-           kind: str = "sweep", frames: int = 40, fps: float = 10.0, hold: float = 1.0,
+           kind: str = "sweep", frames: int = 30, fps: float = 10.0, hold: float = 1.0,
            policy: str | Path | None = None, alpha: float = 0.0, seed: int = 0,
-           steps: int = 200, every: int = 2, max_faces: int | None = 1500,
+           steps: int = 200, every: int = 2, max_faces: int | None = 1000,
            stem: str | None = None, html: bool = True) -> Recording:
     """Write ``STEM.viser`` (and ``STEM.html``) into ``out_dir``; returns their paths.
 
@@ -138,28 +138,32 @@ def _frame_skip() -> int:
     return int(FRAME_SKIP)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="herd record", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="door")
     p.add_argument("--robot", default="sawyer")
     p.add_argument("--kind", choices=KINDS, default="sweep")
     p.add_argument("--out", type=Path, default=Path("static_scenes"), help="output folder")
     p.add_argument("--stem", default=None, help="file name without suffix")
-    p.add_argument("--frames", type=int, default=40, help="sweep: robots from α=0 to 1")
+    p.add_argument("--frames", type=int, default=30, help="sweep: robots from α=0 to 1")
     p.add_argument("--fps", type=float, default=10.0, help="sweep: robots per second")
     p.add_argument("--policy", type=Path, default=None, help="replay: policy file")
     p.add_argument("--alpha", type=float, default=0.0, help="replay: the robot α·1")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=200, help="replay: env steps")
     p.add_argument("--every", type=int, default=2, help="replay: record every n-th step")
-    p.add_argument("--max-faces", type=int, default=1500,
+    p.add_argument("--max-faces", type=int, default=1000,
                    help="decimate meshes above this many faces (0: keep all)")
     p.add_argument("--no-html", action="store_true", help="write only the .viser file")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="herd record",
+                                description=(__doc__ or "").split("\n\n")[0])
+    add_arguments(p)
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     rec = record(args.task, args.robot, args.out, kind=args.kind, frames=args.frames,
                  fps=args.fps, policy=args.policy, alpha=args.alpha, seed=args.seed,
                  steps=args.steps, every=args.every, max_faces=args.max_faces or None,
@@ -169,6 +173,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {p} ({p.stat().st_size / 1e3:.0f} kB)")
     print(f"{rec.frames} frames, {rec.duration:.1f} s")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -60,7 +61,7 @@ class DepsSettings:
     horizon: int = HORIZON              # steps per episode (tests shorten it)
     reward: str = "dense"               # dense: informative even with zero actions
     deterministic: bool = True          # mean actions: less noise in ρ
-    mode: str = "flip"                  # deps.perturbed_alphas
+    mode: Literal["flip", "clip"] = "flip"  # deps.perturbed_alphas
 
     def n(self, dim: int) -> int:
         return int(self.n_perturbations) if self.n_perturbations is not None else dim + 8

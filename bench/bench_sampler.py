@@ -80,7 +80,6 @@ def npg_iteration_split(expert_path, iters: int) -> list[dict]:
                          max_iters=iters, eval_every=10**6, eval_on_batch_success=False,
                          workers=2)
     with tempfile.TemporaryDirectory() as out:
-        t0 = time.perf_counter()
         run(cfg, f"{out}/run", progress=progress)
     rows, prev = [], None
     for rec, stamp in zip(records, stamps, strict=True):
@@ -88,7 +87,6 @@ def npg_iteration_split(expert_path, iters: int) -> list[dict]:
             rows.append({"iteration": rec["train_iters"], "total": stamp - prev,
                          "sample": rec["sample_time"], "update": rec["update_time"]})
         prev = stamp
-    del t0
     return rows
 
 
@@ -97,12 +95,14 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=12, help="episodes per sample() call")
     parser.add_argument("--iters", type=int, default=4, help="NPG iterations to time")
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="threads of the NPG update (the CLI's default is 1)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
 
     import torch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.torch_threads)
     from herd_core.env import make_env
 
     env = make_env(TASK, ROBOT)
@@ -138,7 +138,8 @@ def main() -> None:
         print("NPG iteration split skipped: no DAPG expert in the shared data")
         return
     split = npg_iteration_split(expert, args.iters + 1)
-    print(f"\none NPG iteration (12 x {HORIZON} steps, 2 workers, checkpoint every iteration):")
+    print(f"\none NPG iteration (12 x {HORIZON} steps, 2 workers, torch {args.torch_threads} "
+          f"thread(s), checkpoint every iteration):")
     for r in split:
         other = r["total"] - r["sample"] - r["update"]
         print(f"  iteration {r['iteration']}: total {r['total']:.3f} s = sample {r['sample']:.3f}"

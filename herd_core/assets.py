@@ -8,6 +8,7 @@ pip dependencies, so their paths are derived from the installed packages. Third-
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -15,10 +16,14 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 def adroit_asset_dir() -> Path:
-    """Folder holding gymnasium-robotics' ``adroit_{door,hammer,relocate}.xml``."""
-    import gymnasium_robotics
+    """Folder holding gymnasium-robotics' ``adroit_{door,hammer,relocate}.xml``.
 
-    return Path(gymnasium_robotics.__file__).parent / "envs" / "assets" / "adroit_hand"
+    Located without importing the package (its import prints a reward-version warning).
+    """
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or spec.origin is None:
+        raise ModuleNotFoundError("gymnasium-robotics is not installed (pip install gymnasium-robotics)")
+    return Path(spec.origin).parent / "envs" / "assets" / "adroit_hand"
 
 
 def robosuite_asset_dir() -> Path:

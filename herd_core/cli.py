@@ -243,27 +243,55 @@ def _eval_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, help="door, hammer or relocate")
+    p.add_argument("--robot", required=True, help="sawyer or jaco")
+    p.add_argument("--alpha", default="0",
+                   help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file")
+    p.add_argument("--out", type=Path, required=True, help="MJCF file to write")
+    p.add_argument("--table", action="store_true", help="also print the evolution table")
+
+
+def _export_run(args: argparse.Namespace) -> int:
+    from herd_core.assembly.model import evolution_space, export_mjcf
+
+    try:
+        space = evolution_space(args.robot, args.task)
+        alpha = parse_alpha(args.alpha, space.dim)
+        path = export_mjcf(args.task, args.robot, alpha, args.out)
+    except (ValueError, OSError) as e:
+        raise CLIError(str(e)) from None
+    if args.table:
+        print(space.format_table())
+    print(f"wrote {path} ({args.task}/{args.robot}, |1 - alpha| = {float(((1 - alpha) ** 2).sum() ** 0.5):.3f})")
+    return 0
+
+
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 COMMANDS: dict[str, Command] = {
     "transfer": ("transfer a policy from the source robot to a target robot",
                  _transfer_arguments, _transfer_run),
     "eval": ("success rate of a policy on one robot F(alpha)", _eval_arguments, _eval_run),
+    "export": ("write the robot F(alpha) as a standalone MJCF file", _export_arguments, _export_run),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: dict[str, Command] | None = None) -> argparse.ArgumentParser:
+    commands = COMMANDS if commands is None else commands
     parser = argparse.ArgumentParser(prog="herd", description=(__doc__ or "herd").splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (help_text, add_arguments, _) in COMMANDS.items():
+    for name, (help_text, add_arguments, _) in commands.items():
         add_arguments(sub.add_parser(name, help=help_text, description=help_text))
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: Sequence[str] | None = None, commands: dict[str, Command] | None = None) -> int:
+    """The headless commands; the ``herd`` script (:mod:`app.command`) adds the explorer's."""
+    commands = COMMANDS if commands is None else commands
+    parser = build_parser(commands)
     args = parser.parse_args(argv)
     try:
-        return COMMANDS[args.command][2](args)
+        return commands[args.command][2](args)
     except CLIError as e:
         print(f"herd: error: {e}", file=sys.stderr)
         return 2

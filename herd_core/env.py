@@ -42,6 +42,7 @@ class HerdEnv(gym.Env):
         self.model = self.evolvable.model
         self.data = mujoco.MjData(self.model)
         self.task.bind(self.model)
+        self._scene_at_compile = self.task.read_scene(self.model)
         self._bind()
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(self.task.obs_dim,), dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.task.act_dim,), dtype=np.float32)
@@ -93,7 +94,12 @@ class HerdEnv(gym.Env):
     def set_alpha(self, alpha) -> None:
         """Switch to the robot F(α) in place; the simulation state is kept (call reset for a
         fresh episode). Raises ValueError for α of the wrong length, non-finite or outside [0,1]."""
+        # mj_setConst reads the whole model, the episode's scene randomisation included; settle
+        # on the compiled scene so that a robot does not depend on the episodes run before it.
+        self.task.set_scene(self.model, self._scene_at_compile)
         self.evolvable.set_alpha(alpha)
+        if self._scene:
+            self.task.set_scene(self.model, self._scene)
         mujoco.mj_forward(self.model, self.data)
 
     # -- gym API ---------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is
       checkpoint/policy-SSSSSSS.npz  policy after step SSSSSSS
       checkpoint/baseline-SSSSSSS.npz  value baseline (weights + Adam state, MLPBaseline.state_dict)
       policy.npz, result.json        the final policy and outcome, once the run is finished
+      .lock                          flock()-ed by the process running the transfer
 
 A metrics record holds at least: ``step`` (0, 1, ...), ``kind`` (``check``: line 5 of
 Algorithm 1, ``jacobian``, ``train``: one NPG iteration, ``final_check``: the first evaluation
@@ -35,10 +36,11 @@ of the commit), so the file stays exactly what an uninterrupted run writes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -173,6 +175,22 @@ class RunDir:
                 for junk in folder.glob(pattern):
                     junk.unlink(missing_ok=True)
         return run
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Exclusive use of the folder while a run writes it (a second writer would interleave
+        steps). An OS lock: released by the kernel when the holder dies, even by kill -9."""
+        import fcntl
+
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise RuntimeError(f"{self.path} is in use by another running transfer") from None
+            yield
+        finally:
+            os.close(fd)
 
     def config(self) -> dict[str, Any]:
         cfg = dict(read_json(self.config_path))

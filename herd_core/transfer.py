@@ -60,6 +60,7 @@ fixed thread count, so a run is reproducible given its seed (and thread count).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable
@@ -581,13 +582,21 @@ def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bo
     :class:`herd_core.sampler.Sampler` (tests). Every configuration or file error is raised
     before the first episode is simulated.
     """
-    cfg = config
+    with contextlib.ExitStack() as stack:
+        return _run(config, out_dir, resume, progress, sampler_factory, stack)
+
+
+def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
+         progress: Callable[[dict], None] | None,
+         sampler_factory: Callable[[TransferConfig], SamplerLike] | None,
+         stack: contextlib.ExitStack) -> TransferResult:
     cfg.validate()
     run_dir: RunDir | None = None
     checkpoint = None
     if out_dir is not None and resume and (Path(out_dir) / "config.json").is_file():
         run_dir = RunDir.open(out_dir)
         _check_resume(run_dir, cfg)
+        stack.enter_context(run_dir.lock())
         checkpoint = run_dir.load_checkpoint()
     D = alpha_dim(cfg.task, cfg.robot)
     cfg.validate(D)
@@ -603,6 +612,7 @@ def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bo
                              f"needs {task.obs_dim} -> {task.act_dim}")
     if out_dir is not None and run_dir is None:
         run_dir = RunDir.create(out_dir, {**_resolved(cfg), "alpha_dim": D})
+        stack.enter_context(run_dir.lock())
 
     if sampler_factory is None:
         from herd_core.sampler import Sampler

@@ -51,7 +51,7 @@ def explorer() -> Iterator[Explorer]:
 
 
 @pytest.fixture(scope="module")
-def page(explorer: Explorer, tmp_path_factory: pytest.TempPathFactory) -> Iterator:
+def page(explorer: Explorer) -> Iterator:
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
                                     args=CHROMIUM_ARGS)
@@ -78,7 +78,8 @@ def _slider_box(page, label: str):
                         "//input[not(@type='hidden')]").first
 
 
-def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, page) -> None:
+def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, page,
+                                                         tmp_path: Path) -> None:
     ex = explorer
     page.goto(f"http://127.0.0.1:{ex.server.get_port()}/")
     page.wait_for_function("() => document.body && document.body.innerText.includes("
@@ -96,8 +97,7 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
     box.fill("0.45")
     box.press("Enter")
     sync_api.expect(box).to_have_value("0.45")
-    deadline_ok = page.wait_for_function  # noqa: F841 (readability: Python-side wait below)
-    for _ in range(200):
+    for _ in range(200):  # the value travels page -> websocket -> callback -> sim thread
         ex.settle()
         if np.allclose(ex.env.alpha, 0.45):
             break
@@ -110,7 +110,7 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
     page.wait_for_timeout(4000)  # SwiftShader needs a few frames
     for close in page.locator("button.mantine-Notification-closeButton").all():
         close.click()  # the "software WebGL" notice
-    shot = Path(os.environ.get("PYTEST_TMP", "/tmp")) / "herd_explorer.png"
+    shot = tmp_path / "explorer.png"
     page.screenshot(path=str(shot))
     if os.environ.get("HERD_UPDATE_SCREENSHOT") == "1":
         _save_small_png(shot, SCREENSHOT)

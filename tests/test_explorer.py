@@ -299,6 +299,45 @@ def test_good_policy_replays_and_survives_slider_moves(ex: Explorer, tmp_path: P
     ex.deterministic_box.value = True
 
 
+def test_uploaded_policy_file_is_loaded(ex: Explorer, tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    path = tmp_path / "up.npz"
+    GaussianMLPPolicy.random(ex.replay.obs_dim, ex.replay.act_dim, seed=4).save(path)
+    upload = SimpleNamespace(name="mine.npz", content=path.read_bytes())
+    ex._on_upload(SimpleNamespace(target=SimpleNamespace(value=upload)))  # noqa: SLF001
+    ex.settle()
+    assert ex.replay.label == "mine.npz" and ex.replay.policy is not None
+
+
+def test_job_runner_runs_one_job_at_a_time() -> None:
+    from app.jobs import JobRunner
+
+    runner = JobRunner()
+    release = threading.Event()
+    done: list[tuple[object, BaseException | None]] = []
+    try:
+        assert runner.submit("slow", lambda report, check: release.wait(5.0) and 7,
+                             on_progress=lambda f, t: None,
+                             on_done=lambda r, e: done.append((r, e)))
+        assert not runner.submit("second", lambda report, check: 1,
+                                 on_progress=lambda f, t: None, on_done=lambda r, e: None)
+        release.set()
+        deadline = time.perf_counter() + 5.0
+        while not done and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        assert done == [(7, None)] and runner.busy is None
+        assert runner.submit("failing", lambda report, check: 1 / 0,
+                             on_progress=lambda f, t: None,
+                             on_done=lambda r, e: done.append((r, e)))
+        while len(done) < 2 and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        assert isinstance(done[1][1], ZeroDivisionError) and runner.thread.is_alive()
+    finally:
+        runner.stop()
+    assert not runner.thread.is_alive()
+
+
 class _ProtocolClient:
     """A browser stand-in on viser's websocket: counts as a client, sends GUI updates."""
 
@@ -477,3 +516,16 @@ def test_record_writes_a_small_sweep(tmp_path: Path) -> None:
     assert page.lstrip().lower().startswith("<!doctype html") or "<html" in page[:2000].lower()
     with pytest.raises(ValueError, match="needs a policy"):
         record("door", "sawyer", tmp_path, kind="replay")
+
+
+def test_record_writes_a_policy_replay(tmp_path: Path) -> None:
+    from app.record import record
+
+    policy = tmp_path / "p.npz"
+    GaussianMLPPolicy.random(39, 28, seed=0).save(policy)
+    rec = record("door", "sawyer", tmp_path, kind="replay", policy=policy, alpha=0.5,
+                 steps=6, every=2, max_faces=300, html=False)
+    assert rec.frames == 3 and rec.html_path is None and rec.viser_path.is_file()
+    GaussianMLPPolicy.random(46, 26, seed=0).save(policy)  # a hammer-sized policy
+    with pytest.raises(ValueError, match="observations of size 46"):
+        record("door", "sawyer", tmp_path, kind="replay", policy=policy)

@@ -225,6 +225,9 @@ def test_resume_refuses_another_run(tmp_path, npz_expert):
                 resume=True, sampler_factory=_refuse)
     with pytest.raises(FileExistsError):
         run(_fake_cfg(npz_expert), tmp_path / "r", sampler_factory=_refuse)
+    with RunDir(tmp_path / "r").lock(), pytest.raises(RuntimeError, match="in use"):
+        run(_fake_cfg(npz_expert, max_iters=2), tmp_path / "r", resume=True,
+            sampler_factory=_refuse)
 
 
 # -- real simulation: tiny runs on door / sawyer ------------------------------------------------

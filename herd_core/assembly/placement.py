@@ -23,7 +23,9 @@ recomputes and prints them, and by tests/test_targets.py):
    since a horizontal gripper would put its lower finger through the table. Every target must be
    reached by IK seeded at home with residual <= 1 mm (and 1 mrad).
 5. The base stands outside the table's footprint and faces the workspace (yaw within 60 deg of
-   the direction to the centre of the home and target flange positions).
+   the direction to the centre of the home and target flange positions), at robosuite's height
+   relative to the table top (BASE_HEIGHT, 0.112 m above it) unless no base there meets 1-4; then
+   the search also tries FALLBACK_HEIGHTS. The specs carry no pedestal.
 
 The search (:func:`search_placement`) is a coarse grid over base position and yaw, a damped least
 squares IK for the home posture per candidate (several seeds, null-space pull toward robosuite's
@@ -115,6 +117,13 @@ HOME_QPOS: dict[tuple[str, str], tuple[float, ...]] = {
 APPROACH_PITCH = 0.75
 REACH_TOL = 1e-3  # m and rad: IK residual accepted for a workspace target
 MIN_MARGIN = 0.3  # rad: wanted joint-limit margin at home
+
+# Base height: robosuite stands both arms on its RethinkMount, base 0.912 m above the floor
+# (RobotModel.bottom_offset with the mount), at tables 0.8 m high (robosuite TableArena), i.e. the
+# base 0.112 m above the table top. The ADROIT table top is at z = 0 (its floor at -1), so the
+# search keeps that relation unless no base at this height meets the criteria.
+BASE_HEIGHT = 0.912 - 0.8
+FALLBACK_HEIGHTS = (-0.4, -0.2, 0.0, 0.2, 0.3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,6 +452,12 @@ class PlacementReport:
         return sum(r.robot_contacts > 0 for r in self.reach)
 
     @property
+    def feasible(self) -> bool:
+        """The module's criteria: exact home, margin, no rest contact, everything reached."""
+        return (self.home_pos_err <= 1e-9 and self.home_rot_err <= 1e-9
+                and self.home_margin >= MIN_MARGIN and self.rest_contacts == 0 and self.reach_ok)
+
+    @property
     def score(self) -> float:
         return min(self.home_margin, self.reach_margin) - 0.1 * self.reach_contacts
 
@@ -735,7 +750,7 @@ def search_placement(
     *,
     xs: Vec = (-1.0, -0.8, -0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6, 0.8, 1.0),
     ys: Vec = (-1.4, -1.2, -1.0, -0.8, -0.6, -0.4, -0.2, 0.0, 0.2, 0.4),
-    zs: Vec = (-0.6, -0.4, -0.2, 0.0, 0.2),
+    zs: Vec = (BASE_HEIGHT,),
     yaws_deg: Vec = (-135, -90, -45, 0, 45, 90, 135, 180),
     facing_tol_deg: float = 60.0,
     n_refine: int = 3,
@@ -785,7 +800,8 @@ def search_placement(
     for c in coarse[:n_refine]:
         (x0, y0, z0), yaw0 = c.base
         steps = (-0.1, 0.0, 0.1)
-        fine += grid([x0 + s for s in steps], [y0 + s for s in steps], [z0 + s for s in steps],
+        z_steps = steps if len(zs) > 1 else (0.0,)  # a single height stays fixed
+        fine += grid([x0 + s for s in steps], [y0 + s for s in steps], [z0 + s for s in z_steps],
                      [yaw0 + math.radians(a) for a in (-15.0, 0.0, 15.0)])
     ranked = sorted({c.base: c for c in rank(dict.fromkeys(fine)) + coarse}.values(),
                     key=lambda c: c.key)
@@ -825,6 +841,11 @@ def main() -> None:
         cache: HomeCache = {}
         for task in TASKS:
             base, home, rep = search_placement(task, robot, home_cache=cache)
+            if not rep.feasible:
+                print(f"{task}/{robot}: no base at height {BASE_HEIGHT:.3f} meets the criteria; "
+                      f"searching heights {FALLBACK_HEIGHTS}", flush=True)
+                base, home, rep = search_placement(task, robot, zs=FALLBACK_HEIGHTS,
+                                                   home_cache=cache)
             bases[(task, robot)] = base
             homes[(task, robot)] = home
             print(rep.summary(), flush=True)

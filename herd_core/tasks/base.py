@@ -107,6 +107,10 @@ class Task(ABC):
         """Write a scene randomisation returned by :meth:`randomize` back into the model."""
 
     @abstractmethod
+    def read_scene(self, model: mujoco.MjModel) -> dict[str, np.ndarray]:
+        """The scene fields :meth:`randomize` writes, as they are in the model now."""
+
+    @abstractmethod
     def observe(self, model: mujoco.MjModel, data: mujoco.MjData, hand_q: np.ndarray) -> np.ndarray:
         """The original Adroit observation, with the hand's joints given in gym order."""
 

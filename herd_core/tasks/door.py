@@ -32,6 +32,9 @@ class DoorTask(Task):
     def set_scene(self, model, scene):
         model.body_pos[self.frame_body] = scene["door_body_pos"]
 
+    def read_scene(self, model):
+        return {"door_body_pos": model.body_pos[self.frame_body].copy()}
+
     def observe(self, model, data, hand_q):
         hinge = data.qpos[self.hinge_adr]
         palm = data.site_xpos[self.grasp_site]

@@ -4,11 +4,25 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from gymnasium_robotics.utils.rotations import quat2euler
 
 from herd_core.tasks.base import StepResult, Task, sparse_reward
 
 NAIL_TOLERANCE = 0.01  # m between the nail head and its goal, as in gymnasium-robotics
+
+
+def quat2euler(quat: np.ndarray) -> np.ndarray:
+    """The hammer's orientation as gymnasium-robotics observes it (its ``rotations.quat2euler``).
+
+    Written out here because importing gymnasium_robotics prints a warning on every process.
+    """
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
+    m = mat.reshape(3, 3)
+    cy = np.hypot(m[2, 2], m[1, 2])
+    if cy > np.finfo(np.float64).eps * 4.0:
+        return np.array([-np.arctan2(m[1, 2], m[2, 2]), -np.arctan2(-m[0, 2], cy),
+                         -np.arctan2(m[0, 1], m[0, 0])])
+    return np.array([0.0, -np.arctan2(-m[0, 2], cy), -np.arctan2(-m[1, 0], m[1, 1])])
 
 
 class HammerTask(Task):
@@ -38,6 +52,9 @@ class HammerTask(Task):
 
     def set_scene(self, model, scene):
         model.body_pos[self.board_body] = scene["board_pos"]
+
+    def read_scene(self, model):
+        return {"board_pos": model.body_pos[self.board_body].copy()}
 
     def observe(self, model, data, hand_q):
         return np.concatenate([

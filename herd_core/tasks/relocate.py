@@ -36,6 +36,10 @@ class RelocateTask(Task):
         model.body_pos[self.obj_body] = scene["obj_pos"]
         model.site_pos[self.target_site] = scene["target_pos"]
 
+    def read_scene(self, model):
+        return {"obj_pos": model.body_pos[self.obj_body].copy(),
+                "target_pos": model.site_pos[self.target_site].copy()}
+
     def observe(self, model, data, hand_q):
         obj = data.xpos[self.obj_body]
         palm = data.site_xpos[self.grasp_site]
