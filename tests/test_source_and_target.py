@@ -112,20 +112,20 @@ def test_alpha_one_arm_reaches_and_gripper_closes(robot):
     assert np.linalg.norm(d.xpos[forearm] - start) > 0.15, "the end effector did not move"
     assert np.linalg.norm(d.xpos[forearm] - desired) < 0.02
 
-    servos = env.evolvable.assembly.gripper.servos
-    parts = env.evolvable.assembly.gripper.part_bodies
-    tips = [m.body(parts[f][-1]).id for f in env.evolvable.assembly.gripper.finger_map]
+    # Closing moves every actuated servo toward its closed end (robosuite's format_action sign).
+    servos = [sv for sv in env.evolvable.assembly.gripper.servos if sv.actuator]
+    adr = np.array([m.jnt_qposadr[m.joint(sv.joint).id] for sv in servos])
+    sign = np.array([sv.close_sign for sv in servos])
+    width = np.array([sv.range[1] - sv.range[0] for sv in servos])
 
-    def spread() -> float:
-        pts = np.array([d.xpos[t] for t in tips])
-        return float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).mean())
-
+    env.reset(seed=0)      # arm back home, clear of the door
+    a[:] = 0.0
     a[env._grasp_idx] = -1.0
     for _ in range(60):
         env.step(a)
-    opened = spread()
+    opened = d.qpos[adr].copy()
     a[env._grasp_idx] = 1.0
     for _ in range(60):
         env.step(a)
-    closed = spread()
-    assert closed < opened - 1e-3, (opened, closed, [s.joint for s in servos])
+    closed = d.qpos[adr].copy()
+    assert np.all((closed - opened) * sign > 0.2 * width), (opened, closed)

@@ -290,6 +290,8 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         parent = gm.body(int(gm.body_parentid[gm.body(fb).id])).name
         scene.add_exclude(bodyname1=parent, bodyname2=fb)
 
+    home_q = _polish_home(scene, arm_info.joint_names, h_pose,
+                          np.asarray(placement.HOME_QPOS[(task_name, robot)], float))
     meta = dict(
         arm=ArmLayout(joints=tuple(arm_info.joint_names), actuators=tuple(arm_info.actuator_names),
                       ranges=tuple(arm_info.joint_ranges), ee_body=arm_info.ee_body,
@@ -298,12 +300,26 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
                               servos=tuple(servos), knuckle_targets=knuckle_targets,
                               palm_centre=np.asarray(gripper_in_palm[0], float),
                               grasp_site_in_palm=np.asarray(grasp_site_in_palm, float)),
-        home_q=tuple(map(float, placement.HOME_QPOS[(task_name, robot)])),
+        home_q=tuple(map(float, home_q)),
         mount_home=h_pose,
         mount_on_flange=m_pose,
         hand_bodies=hand_bodies,
     )
     return scene, meta
+
+
+def _polish_home(scene: mujoco.MjSpec, joints, h_pose, q0: np.ndarray) -> np.ndarray:
+    """The home posture to machine precision: the tabled one (4-6 digits) polished by IK."""
+    from herd_core.kinematics import solve_pose_ik
+
+    model = scene.compile()
+    quat = _quat_from_mat(h_pose[1])
+    q, pos_err, rot_err = solve_pose_ik(model, mujoco.MjData(model), joints, "forearm",
+                                        h_pose[0], quat, q0)
+    if pos_err > 1e-9 or rot_err > 1e-9 or np.abs(q - q0).max() > 1e-2:
+        raise AssertionError(f"home posture does not hold the forearm at its gym pose "
+                             f"({pos_err:.2e} m, {rot_err:.2e} rad from {q0})")
+    return q
 
 
 def _drop_shared_assets(scene: mujoco.MjSpec, source: mujoco.MjSpec) -> None:

@@ -90,32 +90,59 @@ MOUNT_FRAME: dict[str, tuple[Vec3, Quat]] = {
     "jaco": ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
 }
 
-# Base placement: (pos of robot0_base in the world, yaw about world z in rad). Computed by
-# ``python -m herd_core.assembly.placement`` (search_placement); the printout also gives margins,
-# clearances and reach residuals.
+# Base placement: (pos of robot0_base in the world, yaw about world z in rad; the base frame is
+# attached with quat yaw_quat(yaw)). Output of ``python -m herd_core.assembly.placement``
+# (search_placement, mujoco 4.0.1, gymnasium-robotics 1.4.2, robosuite 1.5.2), whose printout also
+# gives residuals, margins and clearances. relocate/jaco is the only one off BASE_HEIGHT: no base
+# at 0.112 m reaches the whole relocate workspace with 0.3 rad home margin (Jaco is the smaller arm).
 BASE_POSE: dict[tuple[str, str], tuple[Vec3, float]] = {
-    ("door", "sawyer"): ((0.0, -1.2, -0.4), math.pi / 2),
-    ("hammer", "sawyer"): ((0.0, -1.2, -0.4), math.pi / 2),
-    ("relocate", "sawyer"): ((0.0, -1.2, -0.4), math.pi / 2),
-    ("door", "jaco"): ((0.0, -1.2, -0.4), math.pi / 2),
-    ("hammer", "jaco"): ((0.0, -1.2, -0.4), math.pi / 2),
-    ("relocate", "jaco"): ((0.0, -1.2, -0.4), math.pi / 2),
+    ('door', 'sawyer'): ((-0.2, -0.7, 0.112), 1.5707963267948966),
+    ('hammer', 'sawyer'): ((0.6, -0.7, 0.112), 3.141592653589793),
+    ('relocate', 'sawyer'): ((-0.5, -0.5, 0.112), 1.5707963267948966),
+    ('door', 'jaco'): ((0.3, -0.7, 0.112), 2.356194490192345),
+    ('hammer', 'jaco'): ((0.4, -0.7, 0.112), 2.0943951023931953),
+    ('relocate', 'jaco'): ((0.0, -0.5, 0.0), 1.832595714594046),
 }
 
 # Home arm posture (robot0_ joints in ArmInfo.joint_names order), polished in the combined scene.
 HOME_QPOS: dict[tuple[str, str], tuple[float, ...]] = {
-    ("door", "sawyer"): (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, -1.57),
-    ("hammer", "sawyer"): (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, -1.57),
-    ("relocate", "sawyer"): (0.0, -1.18, 0.0, 2.18, 0.0, 0.57, -1.57),
-    ("door", "jaco"): (3.192, 3.68, 0.0, 1.17, 0.05, 3.76, 3.142),
-    ("hammer", "jaco"): (3.192, 3.68, 0.0, 1.17, 0.05, 3.76, 3.142),
-    ("relocate", "jaco"): (3.192, 3.68, 0.0, 1.17, 0.05, 3.76, 3.142),
+    # home margin 1.10 rad, reach 18 targets, reach margin 1.39 rad, rest clearance >= 20 cm
+    ('door', 'sawyer'): (
+        -1.678054310149993, -0.006749344580156409, -0.36737722043693033, 1.9450809194883156,
+        -1.8146296189444762, -1.8698042937255337, -0.25141199892617766,
+    ),
+    # home margin 1.64 rad, reach 5 targets, reach margin 1.73 rad, rest clearance >= 20 cm
+    ('hammer', 'sawyer'): (
+        0.392472654928825, -0.11388702178010884, -0.5852217481736636, 1.0679768066252369,
+        -0.9560264334096379, 1.336849456834139, 2.5050747368839503,
+    ),
+    # home margin 0.95 rad, reach 14 targets, reach margin 1.04 rad, rest clearance 11.2 cm
+    ('relocate', 'sawyer'): (
+        -1.9917441252571095, -0.2875021924767183, -0.22058825441872545, 1.1928051476143369,
+        -1.8502914822584837, -2.0218523417711274, 0.7284242720918308,
+    ),
+    # home margin 0.52 rad, reach 18 targets, reach margin 0.24 rad, rest clearance >= 20 cm
+    ('door', 'jaco'): (
+        1.8007394957512315, 4.457755389444672, 0.30035703769487027, 1.0393847365302913,
+        -1.9878137439245311, 1.9446454905034491, 1.4583460849785657,
+    ),
+    # home margin 0.67 rad, reach 5 targets, reach margin 0.64 rad, rest clearance >= 20 cm
+    ('hammer', 'jaco'): (
+        1.6557980686990377, 4.42958351613893, 0.2857434135651537, 1.3362718285250634,
+        -1.9539830147406314, 1.8045370218972996, 1.7273617161493424,
+    ),
+    # home margin 0.33 rad, reach 14 targets, reach margin 0.01 rad, rest clearance 1.5 cm
+    ('relocate', 'jaco'): (
+        -0.5737833543546841, 4.735892423485154, 1.3129759797539116, 0.8531909501795105,
+        2.9356017832375363, 1.474176406429519, 2.964906545312492,
+    ),
 }
 
 # How far table-level grasp points are also checked pitched down (rad): the ADROIT arm's ARRx
 # range is +-0.75 rad (adroit_door.xml / adroit_relocate.xml), the most the source hand can pitch.
 APPROACH_PITCH = 0.75
 REACH_TOL = 1e-3  # m and rad: IK residual accepted for a workspace target
+CLEARANCE_CAP = 0.2  # m: rest clearances are computed up to this distance
 MIN_MARGIN = 0.3  # rad: wanted joint-limit margin at home
 
 # Base height: robosuite stands both arms on its RethinkMount, base 0.912 m above the floor
@@ -140,12 +167,6 @@ def _mat(quat: Vec) -> np.ndarray:
     m = np.zeros(9)
     mujoco.mju_quat2Mat(m, np.asarray(quat, float))
     return m.reshape(3, 3)
-
-
-def _quat(mat: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(mat, float).reshape(-1))
-    return q
 
 
 def _mul_quat(a: Vec, b: Vec) -> np.ndarray:
@@ -432,7 +453,7 @@ class PlacementReport:
     home_margins: tuple[float, ...]
     rest_contacts: int  # robot-scene contacts, summed over all randomised scene states
     rest_self_contacts: tuple[str, ...]  # robot-robot contact pairs at rest ("geom1/geom2")
-    rest_clearance: float  # smallest robot-geom / scene-geom distance at rest (m, capped at 0.2)
+    rest_clearance: float  # smallest robot-geom / scene-geom distance at rest (m, <= CLEARANCE_CAP)
     reach: tuple[ReachResult, ...]
 
     @property
@@ -467,7 +488,8 @@ class PlacementReport:
             f"{self.task:8s} {self.robot:6s} base={tuple(round(v, 3) for v in self.base_pose[0])} "
             f"yaw={math.degrees(self.base_pose[1]):.0f}deg  home err {self.home_pos_err:.1e} m "
             f"{self.home_rot_err:.1e} rad, margin {self.home_margin:.2f} rad, rest contacts "
-            f"{self.rest_contacts} (self {len(self.rest_self_contacts)}), clearance {self.rest_clearance * 100:.1f} cm | reach "
+            f"{self.rest_contacts} (self {len(self.rest_self_contacts)}), clearance "
+            f"{_cm(self.rest_clearance)} | reach "
             f"{sum(r.pos_err <= REACH_TOL and r.rot_err <= REACH_TOL for r in self.reach)}"
             f"/{len(self.reach)} (worst {worst.pos_err if worst else 0:.1e} m), margin "
             f"{self.reach_margin:.2f} rad, postures touching fixed scene {self.reach_contacts}"
@@ -479,6 +501,10 @@ def _reach_nullspace(info: ArmInfo) -> dict:
     redundant arm uses its self-motion to stay away from limits (what a differential-IK
     controller with a posture task would do)."""
     return {"rest_q": np.array(info.joint_ranges).mean(axis=1), "rest_gain": 0.1}
+
+
+def _cm(distance: float) -> str:
+    return f">= {CLEARANCE_CAP * 100:.0f} cm" if distance >= CLEARANCE_CAP else f"{distance * 100:.1f} cm"
 
 
 def _wrap_continuous(q: np.ndarray, info: ArmInfo) -> np.ndarray:
@@ -541,7 +567,9 @@ def _collides(model: mujoco.MjModel, g1: int, g2: int) -> bool:
     )
 
 
-def _clearance(model: mujoco.MjModel, data: mujoco.MjData, info: ArmInfo, cap: float = 0.2) -> float:
+def _clearance(
+    model: mujoco.MjModel, data: mujoco.MjData, info: ArmInfo, cap: float = CLEARANCE_CAP
+) -> float:
     """Smallest distance between a colliding robot geom and a colliding non-robot, non-hand geom."""
     robot = set(_robot_geoms(model, info).tolist())
     hand_bodies = {model.body(FOREARM_BODY).id}
@@ -834,28 +862,39 @@ def polish_home(
     return tuple(map(float, _wrap_continuous(q, info)))
 
 
+def _literal_tables(reports: Sequence[PlacementReport]) -> str:
+    """BASE_POSE / HOME_QPOS as Python source, with each entry's margins as a comment."""
+    lines = ["BASE_POSE: dict[tuple[str, str], tuple[Vec3, float]] = {"]
+    for r in reports:
+        lines.append(f"    ({r.task!r}, {r.robot!r}): ({r.base_pose[0]!r}, {r.base_pose[1]!r}),")
+    lines += ["}", "", "HOME_QPOS: dict[tuple[str, str], tuple[float, ...]] = {"]
+    for r in reports:
+        q = [repr(v) for v in r.home_qpos]
+        lines.append(f"    # home margin {r.home_margin:.2f} rad, reach {len(r.reach)} targets, "
+                     f"reach margin {r.reach_margin:.2f} rad, rest clearance "
+                     f"{_cm(r.rest_clearance)}")
+        lines.append(f"    ({r.task!r}, {r.robot!r}): (")
+        lines.append("        " + ", ".join(q[:4]) + ",")
+        lines.append("        " + ", ".join(q[4:]) + ",")
+        lines.append("    ),")
+    lines.append("}")
+    return "\n".join(lines)
+
+
 def main() -> None:
-    bases: dict[tuple[str, str], tuple[Vec3, float]] = {}
-    homes: dict[tuple[str, str], tuple[float, ...]] = {}
+    reports: list[PlacementReport] = []
     for robot in ROBOTS:
         cache: HomeCache = {}
         for task in TASKS:
-            base, home, rep = search_placement(task, robot, home_cache=cache)
+            _, _, rep = search_placement(task, robot, home_cache=cache)
             if not rep.feasible:
                 print(f"{task}/{robot}: no base at height {BASE_HEIGHT:.3f} meets the criteria; "
                       f"searching heights {FALLBACK_HEIGHTS}", flush=True)
-                base, home, rep = search_placement(task, robot, zs=FALLBACK_HEIGHTS,
-                                                   home_cache=cache)
-            bases[(task, robot)] = base
-            homes[(task, robot)] = home
+                _, _, rep = search_placement(task, robot, zs=FALLBACK_HEIGHTS, home_cache=cache)
             print(rep.summary(), flush=True)
-    print("\nBASE_POSE = {")
-    for k, (p, yaw) in bases.items():
-        print(f"    {k!r}: ({tuple(p)!r}, {yaw!r}),")
-    print("}\n\nHOME_QPOS = {")
-    for k, q in homes.items():
-        print(f"    {k!r}: {tuple(q)!r},")
-    print("}")
+            reports.append(rep)
+    print()
+    print(_literal_tables(reports))
 
 
 if __name__ == "__main__":
