@@ -30,10 +30,13 @@ _KINDS = {
     "joint": ("jnt", mujoco.mjtObj.mjOBJ_JOINT),
     "actuator": ("actuator", mujoco.mjtObj.mjOBJ_ACTUATOR),
     "site": ("site", mujoco.mjtObj.mjOBJ_SITE),
+    "dof": ("dof", mujoco.mjtObj.mjOBJ_JOINT),   # a joint's dof fields, addressed by joint name
 }
 # MjSpec attribute → model field suffix, where they differ
 _MODEL_ATTR = {"ipos": "ipos", "inertia": "inertia", "pos": "pos", "quat": "quat", "mass": "mass",
-               "size": "size", "range": "range", "ctrlrange": "ctrlrange", "gravcomp": "gravcomp"}
+               "size": "size", "range": "range", "ctrlrange": "ctrlrange", "gravcomp": "gravcomp",
+               "armature": "armature"}
+_SPEC_KIND = {"dof": "joint"}
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,8 @@ class FieldBinding:
     # MjSpec value = model value + spec_offset. Only mesh geoms need it: the compiler moves a
     # mesh geom's frame to the mesh's centre, a constant offset from the authored position.
     spec_offset: tuple[float, ...] | None = None
+    # Interpolate the logarithm (θ = log value): for quantities spanning orders of magnitude.
+    log: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
@@ -63,6 +68,9 @@ class FieldBinding:
     def value(self, a: float) -> np.ndarray:
         # The same expression as the in-place writer (src + α·span), so both paths agree to the bit.
         s, t = np.asarray(self.source, dtype=np.float64), np.asarray(self.target, dtype=np.float64)
+        if self.log:
+            ls = np.log(s)
+            return np.exp(ls + a * (np.log(t) - ls))
         return s + a * (t - s)
 
     def describe(self) -> str:
@@ -195,7 +203,7 @@ class EvolutionSpace:
         alpha = self.validate(alpha)
         for a, p in zip(alpha, self.parameters, strict=True):
             for b in p.bindings:
-                element = getattr(spec, b.kind)(b.name)
+                element = getattr(spec, _SPEC_KIND.get(b.kind, b.kind))(b.name)
                 if element is None:
                     raise KeyError(f"assembly spec has no {b.kind} {b.name!r}")
                 current = np.array(getattr(element, b.attr), dtype=np.float64).reshape(-1)
@@ -220,24 +228,30 @@ class InPlaceEvolver:
     def __init__(self, space: EvolutionSpace, model: mujoco.MjModel):
         self.space = space
         self.model = model
-        groups: dict[str, tuple[list[int], list[int], list[float], list[float]]] = {}
+        groups: dict[tuple[str, bool], tuple[list[int], list[int], list[float], list[float]]] = {}
         for p_idx, p in enumerate(space.parameters):
             for b in p.bindings:
                 _, obj = _KINDS[b.kind]
                 eid = mujoco.mj_name2id(model, obj, b.name)
                 if eid < 0:
                     raise KeyError(f"model has no {b.kind} {b.name!r} bound by {p.name}")
+                if b.kind == "dof":
+                    eid = int(model.jnt_dofadr[eid])
                 arr = getattr(model, b.model_field)
                 width = arr.shape[1] if arr.ndim == 2 else 1
-                flat, params, src, tgt = groups.setdefault(b.model_field, ([], [], [], []))
+                flat, params, src, tgt = groups.setdefault((b.model_field, b.log), ([], [], [], []))
                 for i, s, t in zip(b.index, b.source, b.target, strict=True):
                     flat.append(eid * width + i)
                     params.append(p_idx)
                     src.append(s)
                     tgt.append(t)
-        self._writes = [(name, np.array(f), np.array(p), np.array(s), np.array(t) - np.array(s))
-                        for name, (f, p, s, t) in groups.items()]
-        quat_rows = {int(f) // 4 for name, fl, *_ in self._writes if name == "body_quat" for f in fl}
+        self._writes = []
+        for (name, log), (f, p, s, t) in groups.items():
+            src, tgt = np.array(s), np.array(t)
+            if log:
+                src, tgt = np.log(src), np.log(tgt)
+            self._writes.append((name, log, np.array(f), np.array(p), src, tgt - src))
+        quat_rows = {int(f) // 4 for name, _, fl, *_ in self._writes if name == "body_quat" for f in fl}
         self._quat_rows = np.array(sorted(quat_rows), dtype=int)
         self._switches = []
         for p_idx, p in enumerate(space.parameters):
@@ -250,9 +264,9 @@ class InPlaceEvolver:
     def apply(self, alpha: np.ndarray, *, validated: bool = False) -> None:
         alpha = alpha if validated else self.space.validate(alpha)
         m = self.model
-        for name, flat, params, src, span in self._writes:
-            arr = getattr(m, name)
-            arr.reshape(-1)[flat] = src + alpha[params] * span
+        for name, log, flat, params, src, span in self._writes:
+            value = src + alpha[params] * span
+            getattr(m, name).reshape(-1)[flat] = np.exp(value) if log else value
         for arr, eid, p_idx, sw in self._switches:
             arr[eid] = sw.value(alpha[p_idx])
         if self._quat_rows.size:

@@ -47,6 +47,12 @@ MASS_EPS = 1e-4      # "negligible mass" ratio; zero mass would make locked dofs
 # A frozen joint's range is [c - w, c + w]: MuJoCo's compiler rejects lo == hi, and 1e-9 rad
 # (or m) is far below anything the simulation resolves.
 FROZEN = 1e-9
+# Virtual confinement, second half: the robot's joints start with this armature (reflected
+# inertia) and reach robosuite's on a log scale. The ADROIT arm servos (kp 500, up to ~375 N·m)
+# react on the flange; robosuite's torque limits (9–80 N·m) cannot hold that, but a heavy
+# flange can, and the DAPG expert keeps its success while the range confinement opens
+# (measured: 30 % → 100 % at α = 0.03·1). Also measured in alpha0-feasibility.md (armature 1e4).
+CONFINEMENT_ARMATURE = 1e4
 
 FINGERS = ("th", "ff", "mf", "rf", "lf")
 FINGER_GROUP = {"th": "thumb", "ff": "first finger", "mf": "middle finger",
@@ -309,9 +315,13 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
                                      strict=True):
         b.append(_open_range("joint", joint, "range", home, rng))
         b.append(_open_range("actuator", act, "ctrlrange", home, rng))
+        armature = float(r.get("joint", joint, "armature")[0])
+        b.append(FieldBinding("dof", joint, "armature", (0,), (CONFINEMENT_ARMATURE,), (armature,),
+                              log=True))
     add("elbow_joint_range", "arm",
-        "ADROIT arm joints freeze; the virtual confinement of the robot opens from its home "
-        "posture to robosuite's joint ranges", "robot joint range, mean width (rad)", 0.0,
+        "ADROIT arm joints freeze; the virtual confinement of the robot opens: its joint ranges "
+        "grow from the home posture to robosuite's, its armature falls from 1e4 to robosuite's "
+        "(log scale)", "robot joint range, mean width (rad)", 0.0,
         float(np.mean([rg[1] - rg[0] for rg in asm.arm.ranges])), b)
 
     names = parameter_names(asm.robot)
