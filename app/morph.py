@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+# Which id space a binding's element name lives in ("dof" fields are addressed by joint name).
 _OBJ = {"body": mujoco.mjtObj.mjOBJ_BODY, "geom": mujoco.mjtObj.mjOBJ_GEOM,
-        "joint": mujoco.mjtObj.mjOBJ_JOINT, "actuator": mujoco.mjtObj.mjOBJ_ACTUATOR,
-        "site": mujoco.mjtObj.mjOBJ_SITE}
-_PREFIX = {"body": "body", "geom": "geom", "joint": "jnt", "actuator": "actuator", "site": "site"}
+        "joint": mujoco.mjtObj.mjOBJ_JOINT, "dof": mujoco.mjtObj.mjOBJ_JOINT,
+        "actuator": mujoco.mjtObj.mjOBJ_ACTUATOR, "site": mujoco.mjtObj.mjOBJ_SITE}
 
 _MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
 _SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -47,18 +47,20 @@ def _quat2mat(q: np.ndarray) -> np.ndarray:
 class FieldMap:
     """Where the evolution writes one model field, so the field can be evaluated at any α.
 
-    ``at(alpha, base)`` is ``base`` with every bound entry set to source + α_i·(target − source),
-    the same expression the core writes in place; entries no parameter binds keep ``base``.
+    ``at(alpha, base)`` is ``base`` with every bound entry set to its value at α, by the same
+    rule as the core's in-place writer: source + α_i·(target − source), or the same on the
+    logarithm for a binding marked ``log``; entries no parameter binds keep ``base``. Only
+    the geom and body fields the explorer reads go through here (sizes, masses).
     """
 
     def __init__(self, space, model: mujoco.MjModel, field: str) -> None:
         self.field = field
         arr = getattr(model, field)
         width = arr.shape[1] if arr.ndim == 2 else 1
-        flat, params, src, tgt = [], [], [], []
+        flat, params, src, tgt, log = [], [], [], [], []
         for p_idx, p in enumerate(space.parameters):
             for b in p.bindings:
-                if f"{_PREFIX[b.kind]}_{b.attr}" != field:
+                if b.model_field != field:
                     continue
                 eid = mujoco.mj_name2id(model, _OBJ[b.kind], b.name)
                 if eid < 0:
@@ -68,15 +70,22 @@ class FieldMap:
                     params.append(p_idx)
                     src.append(s)
                     tgt.append(t)
+                    log.append(bool(getattr(b, "log", False)))
         self.flat = np.array(flat, dtype=np.int64)
         self.params = np.array(params, dtype=np.int64)
-        self.src = np.array(src, dtype=np.float64)
-        self.span = np.array(tgt, dtype=np.float64) - self.src
+        self.log = np.array(log, dtype=bool)
+        s_arr = np.array(src, dtype=np.float64)
+        t_arr = np.array(tgt, dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            self.src = np.where(self.log, np.log(np.where(self.log, s_arr, 1.0)), s_arr)
+            self.span = np.where(self.log, np.log(np.where(self.log, t_arr, 1.0)), t_arr) \
+                - self.src
         self.elements = {int(f) // width for f in self.flat}  # ids of bound elements
 
     def at(self, alpha: np.ndarray, base: np.ndarray) -> np.ndarray:
         out = np.array(base, dtype=np.float64, copy=True)
-        out.reshape(-1)[self.flat] = self.src + np.asarray(alpha)[self.params] * self.span
+        value = self.src + np.asarray(alpha)[self.params] * self.span
+        out.reshape(-1)[self.flat] = np.where(self.log, np.exp(value), value)
         return out
 
 

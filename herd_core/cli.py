@@ -273,6 +273,8 @@ COMMANDS: dict[str, Command] = {
                  _transfer_arguments, _transfer_run),
     "eval": ("success rate of a policy on one robot F(alpha)", _eval_arguments, _eval_run),
     "export": ("write the robot F(alpha) as a standalone MJCF file", _export_arguments, _export_run),
+    # (help, add_arguments, run) from a stdlib-only module: torch loads when the command runs
+    "expert": __import__("herd_core.expert_cli", fromlist=["COMMAND"]).COMMAND,
 }
 
 

@@ -245,23 +245,18 @@ def dapg_update(policy: GaussianMLPPolicy, obs: np.ndarray, act: np.ndarray, adv
                 weights: DAPGWeights, npg_config=None):
     """One DAPG step; returns (new policy, NPGStats, DAPGStepInfo). ``policy`` is unchanged.
 
-    The advantages are whitened here and handed to the NPG unwhitened-again
-    (``whiten_advantages=False``) so that the max in w_k is taken on exactly the advantages the
-    RL term uses.
+    ``adv`` are the raw (GAE) advantages: the NPG whitens them as usual (``npg_config``'s
+    ``whiten_advantages``), and w_k takes its max on the same whitening done here in numpy
+    (equal to rounding). With w_k = 0 the step is exactly :func:`~herd_core.rl.npg.npg_update`.
     """
-    import dataclasses
-
     from herd_core.rl.npg import NPGConfig, npg_update, policy_gradient
 
     cfg = npg_config or NPGConfig()
-    a = whiten(adv)
-    if not cfg.whiten_advantages:
-        a = np.asarray(adv, dtype=np.float64)   # the caller asked for raw advantages
+    a = whiten(adv) if cfg.whiten_advantages else np.asarray(adv, dtype=np.float64)
     w = weights.weight(iteration, a)
     n = int(np.shape(obs)[0])
     extra = demo_gradient(policy, demo_obs, demo_act, w, n) if w > 0 else None
-    new, stats = npg_update(policy, obs, act, a, dataclasses.replace(cfg, whiten_advantages=False),
-                            extra_grad=extra)
+    new, stats = npg_update(policy, obs, act, adv, cfg, extra_grad=extra)
     rl_norm = float(np.linalg.norm(policy_gradient(policy, obs, act, a))) if extra is not None \
         else stats.grad_norm
     info = DAPGStepInfo(demo_weight=w, max_advantage=float(np.max(a)),

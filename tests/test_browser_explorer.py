@@ -82,9 +82,11 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
                                                          tmp_path: Path) -> None:
     ex = explorer
     page.goto(f"http://127.0.0.1:{ex.server.get_port()}/")
+    # Poll on a timer: the default polls every animation frame, which SwiftShader
+    # delivers about once a second.
     page.wait_for_function("() => document.body && document.body.innerText.includes("
                            "'overall progress') && !document.body.innerText.includes("
-                           "'Connecting')")
+                           "'Connecting')", polling=250)
     assert len(ex.server.get_clients()) >= 1
 
     # A slider typed to a new value changes the robot.
@@ -119,7 +121,7 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
     page.get_by_role("tab", name="DEPS").click()
     page.get_by_role("button", name="Estimate Jacobian").click()
     page.wait_for_function("() => document.body.innerText.includes("
-                           "'angle to the straight line')", timeout=120_000)
+                           "'angle to the straight line')", polling=250, timeout=120_000)
     assert ex.wait_for_jobs()
     assert ex.job_bar.value == 100.0
     bars = page.locator("[data-bar]")

@@ -93,6 +93,13 @@ def test_field_map_evaluates_bound_entries_only() -> None:
     np.testing.assert_array_equal(size[model.geom("arm_col").id], model.geom_size[
         model.geom("arm_col").id])  # unbound: untouched
 
+    # A log binding interpolates the logarithm, as the core's in-place writer does.
+    log_space = EvolutionSpace("toy", [EvolutionParameter(
+        "finger_mass", "finger", "mass 1 → 1e-4 on a log scale", "kg", 1.0, 1e-4,
+        bindings=(FieldBinding("body", "finger", "mass", (0,), (1.0,), (1e-4,), log=True),))])
+    mass = FieldMap(log_space, model, "body_mass").at(np.array([0.5]), model.body_mass)
+    assert mass[model.body("finger").id] == pytest.approx(1e-2)
+
 
 def test_mesh_morph_scales_meshes_with_their_collision_geometry() -> None:
     model = mujoco.MjModel.from_xml_string(_MORPH_XML)
