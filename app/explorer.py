@@ -437,6 +437,10 @@ class Explorer:
 
     def _start_training(self) -> None:
         """Simulation thread: train the replayed policy at the current α for k iterations."""
+        if self.jobs.busy is not None:  # before touching the trainer a job may be using
+            self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
+                        self.train_md)
+            return
         alpha = self.env.alpha
         k = int(self.k_number.value)
         if k < 1:

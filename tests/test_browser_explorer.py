@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +23,7 @@ import pytest
 import viser
 
 from app.explorer import Explorer, ExplorerConfig
+from app.scene import SceneConfig
 from app.work import DepsSettings
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -43,8 +45,13 @@ sync_api = pytest.importorskip("playwright.sync_api",
 @pytest.fixture(scope="module")
 def explorer() -> Iterator[Explorer]:
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    # Decimated meshes (272k faces → about 40k): SwiftShader draws every frame on the CPU,
+    # and the page's responsiveness (every Playwright action) follows its frame rate. The
+    # README screenshot shows the full meshes, as the explorer sends them.
+    faces = None if os.environ.get("HERD_UPDATE_SCREENSHOT") == "1" else 3000
     ex = Explorer(server, ExplorerConfig(sampler_workers=0, envs_per_worker=1,
-                                         deps=DepsSettings(horizon=3)),
+                                         deps=DepsSettings(horizon=3),
+                                         scene=SceneConfig(max_mesh_faces=faces)),
                   owns_server=True).start()
     yield ex
     ex.stop()
@@ -55,7 +62,7 @@ def page(explorer: Explorer) -> Iterator:
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
                                     args=CHROMIUM_ARGS)
-        context = browser.new_context(viewport={"width": 1100, "height": 700})
+        context = browser.new_context(viewport={"width": 1000, "height": 640})
         # Everything the page needs is served by viser itself: refuse anything else.
         context.route("**/*", lambda route: route.continue_()
                       if route.request.url.startswith("http://127.0.0.1") or
@@ -87,39 +94,37 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
     page.wait_for_function("() => document.body && document.body.innerText.includes("
                            "'overall progress') && !document.body.innerText.includes("
                            "'Connecting')", polling=250)
-    assert len(ex.server.get_clients()) >= 1
+    _wait(lambda: len(ex.server.get_clients()) >= 1, "the page never counted as a client")
 
     # A slider typed to a new value changes the robot.
     gripper = ex.env.model.geom("gripper0_r_finger").id
     node = ex.scene.node(gripper)
     before = np.array(node.handle.batched_scales[node.index])
+    # focus + keyboard, not click/fill: those wait for the element to be "stable" over two
+    # animation frames, which costs seconds each at SwiftShader's frame rate.
     box = _slider_box(page, "overall progress")
-    box.click()
-    box.press("Control+A")
-    box.fill("0.45")
-    box.press("Enter")
-    sync_api.expect(box).to_have_value("0.45")
-    for _ in range(200):  # the value travels page -> websocket -> callback -> sim thread
-        ex.settle()
-        if np.allclose(ex.env.alpha, 0.45):
-            break
-        page.wait_for_timeout(50)
-    np.testing.assert_allclose(ex.env.alpha, 0.45)
+    box.focus()
+    page.keyboard.press("Control+A")
+    page.keyboard.type("0.45")
+    page.keyboard.press("Enter")
+    sync_api.expect(box).to_have_value("0.45", timeout=60_000)
+    # The value travels page -> websocket -> callback -> simulation thread.
+    _wait(lambda: ex.settle() or np.allclose(ex.env.alpha, 0.45), "α never reached 0.45")
     after = np.array(node.handle.batched_scales[node.index])
     assert np.all(after > before) and np.allclose(after, 0.45, atol=0.05)  # gripper grows
 
     # The README screenshot: the robot half-way (α = 0.45·1), control panel open.
     page.wait_for_timeout(4000)  # SwiftShader needs a few frames
     for close in page.locator("button.mantine-Notification-closeButton").all():
-        close.click()  # the "software WebGL" notice
+        close.click(force=True)  # the "software WebGL" notice
     shot = tmp_path / "explorer.png"
     page.screenshot(path=str(shot))
     if os.environ.get("HERD_UPDATE_SCREENSHOT") == "1":
         _save_small_png(shot, SCREENSHOT)
 
     # A button click starts a background job and its result shows in the page.
-    page.get_by_role("tab", name="DEPS").click()
-    page.get_by_role("button", name="Estimate Jacobian").click()
+    page.get_by_role("tab", name="DEPS").click(force=True)
+    page.get_by_role("button", name="Estimate Jacobian").click(force=True)
     page.wait_for_function("() => document.body.innerText.includes("
                            "'angle to the straight line')", polling=250, timeout=120_000)
     assert ex.wait_for_jobs()
@@ -127,6 +132,13 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
     bars = page.locator("[data-bar]")
     assert bars.count() >= ex.space.dim  # J (and the step chart) drawn in the DOM
     assert ex.viewer.running
+
+
+def _wait(cond, message: str, timeout: float = 90.0) -> None:
+    deadline = time.perf_counter() + timeout
+    while not cond():
+        assert time.perf_counter() < deadline, message
+        time.sleep(0.1)
 
 
 def _save_small_png(src: Path, dst: Path) -> None:
