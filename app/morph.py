@@ -45,48 +45,21 @@ def _quat2mat(q: np.ndarray) -> np.ndarray:
 
 
 class FieldMap:
-    """Where the evolution writes one model field, so the field can be evaluated at any α.
+    """One model field of the evolution, evaluated at any α without touching a model.
 
-    ``at(alpha, base)`` is ``base`` with every bound entry set to its value at α, by the same
-    rule as the core's in-place writer: source + α_i·(target − source), or the same on the
-    logarithm for a binding marked ``log``; entries no parameter binds keep ``base``. Only
-    the geom and body fields the explorer reads go through here (sizes, masses).
+    A thin view of the core's :class:`~herd_core.evolution.InPlaceEvolver`, so the explorer's
+    mesh scales follow exactly the rule the simulation uses.
     """
 
     def __init__(self, space, model: mujoco.MjModel, field: str) -> None:
+        from herd_core.evolution import InPlaceEvolver
+
         self.field = field
-        arr = getattr(model, field)
-        width = arr.shape[1] if arr.ndim == 2 else 1
-        flat, params, src, tgt, log = [], [], [], [], []
-        for p_idx, p in enumerate(space.parameters):
-            for b in p.bindings:
-                if b.model_field != field:
-                    continue
-                eid = mujoco.mj_name2id(model, _OBJ[b.kind], b.name)
-                if eid < 0:
-                    raise KeyError(f"model has no {b.kind} {b.name!r} (bound by {p.name})")
-                for i, s, t in zip(b.index, b.source, b.target, strict=True):
-                    flat.append(eid * width + i)
-                    params.append(p_idx)
-                    src.append(s)
-                    tgt.append(t)
-                    log.append(bool(getattr(b, "log", False)))
-        self.flat = np.array(flat, dtype=np.int64)
-        self.params = np.array(params, dtype=np.int64)
-        self.log = np.array(log, dtype=bool)
-        s_arr = np.array(src, dtype=np.float64)
-        t_arr = np.array(tgt, dtype=np.float64)
-        with np.errstate(divide="ignore"):
-            self.src = np.where(self.log, np.log(np.where(self.log, s_arr, 1.0)), s_arr)
-            self.span = np.where(self.log, np.log(np.where(self.log, t_arr, 1.0)), t_arr) \
-                - self.src
-        self.elements = {int(f) // width for f in self.flat}  # ids of bound elements
+        self._evolver = InPlaceEvolver(space, model)   # reads the model, writes nothing
+        self.elements = self._evolver.bound_elements(field)
 
     def at(self, alpha: np.ndarray, base: np.ndarray) -> np.ndarray:
-        out = np.array(base, dtype=np.float64, copy=True)
-        value = self.src + np.asarray(alpha)[self.params] * self.span
-        out.reshape(-1)[self.flat] = np.where(self.log, np.exp(value), value)
-        return out
+        return self._evolver.field_values(self.field, alpha, base)
 
 
 def _half_extents(gtype: int, size: np.ndarray) -> np.ndarray:

@@ -92,19 +92,10 @@ class RunView:
 
 
 def load_run(path: str | Path) -> RunView:
-    """Read a run folder without writing to it (a run may still be going on).
+    """Read a run folder without writing to it (a run may still be going on)."""
+    from herd_core.runs import RunDir, read_json
 
-    ``RunDir.open`` creates missing sub-folders and touches metrics.jsonl, so the checks it
-    makes are repeated here on a bare ``RunDir``; its readers do the rest.
-    """
-    from herd_core.runs import FORMAT, RunDir, read_json
-
-    run = RunDir(Path(path).expanduser())
-    if not run.config_path.is_file():
-        raise FileNotFoundError(f"{run.path} is not a herd run folder (no config.json)")
-    fmt = read_json(run.config_path).get("format")
-    if fmt != FORMAT:
-        raise ValueError(f"{run.config_path}: not a herd run (format {fmt!r})")
+    run = RunDir.read_only(Path(path).expanduser())
     result_path = run.path / "result.json"
     metrics = run.metrics() if run.metrics_path.is_file() else []
     return RunView(path=run.path, config=run.config(), phases=tuple(run.phases()),

@@ -162,8 +162,8 @@ class Trainer:
         """One NPG iteration on F(clip(α + β·l)) (β per episode; all at α when l is None),
         then a deterministic evaluation on F(α + l) (F(α) without l)."""
         from herd_core.rl.baseline import MLPBaseline
-        from herd_core.rl.gae import batch_targets
-        from herd_core.rl.npg import NPGConfig, npg_update
+        from herd_core.rl.iteration import npg_iteration
+        from herd_core.rl.npg import NPGConfig
 
         alpha = np.asarray(alpha, dtype=np.float64)
         n = settings.batch_episodes
@@ -179,23 +179,11 @@ class Trainer:
             target = next_alpha(alpha, l)
         batch = sampler.sample(self.policy, robots, self.rng.integers(0, _SEED_HIGH, size=n),
                                False, settings.reward, horizon=settings.horizon)
-        obs, steps = batch.obs, batch.steps
-        last_obs = np.stack([p.last_obs for p in batch.paths])
-        last_t = np.array([p.length for p in batch.paths])
-        values_all = self.baseline.predict(np.vstack([obs, last_obs]),
-                                           np.concatenate([steps, last_t]))
-        values, last_values = values_all[:obs.shape[0]], values_all[obs.shape[0]:]
-        paths, start = [], 0
-        for p, lv in zip(batch.paths, last_values, strict=True):
-            paths.append({"rewards": p.rewards, "values": values[start:start + p.length],
-                          "terminated": p.terminated, "last_value": float(lv)})
-            start += p.length
-        adv, returns = batch_targets(paths, settings.gamma, settings.gae_lambda)
         cfg = dataclasses.replace(NPGConfig(gamma=settings.gamma, gae_lambda=settings.gae_lambda,
                                             step_size=settings.step_size),
                                   seed=self.iterations)
-        self.policy, _ = npg_update(self.policy, obs, batch.act, adv, cfg)
-        self.baseline.fit(obs, steps, returns, seed=int(self.rng.integers(_SEED_HIGH)))
+        self.policy = npg_iteration(self.policy, self.baseline, batch, cfg,
+                                    fit_seed=int(self.rng.integers(_SEED_HIGH))).policy
         self.iterations += 1
         m = settings.eval_episodes
         ev = sampler.sample(self.policy, np.tile(target, (m, 1)),

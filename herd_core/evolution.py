@@ -261,6 +261,24 @@ class InPlaceEvolver:
                     raise KeyError(f"model has no {sw.kind} {sw.name!r} switched by {p.name}")
                 self._switches.append((getattr(model, sw.model_field), eid, p_idx, sw))
 
+    def field_values(self, field: str, alpha, base: np.ndarray) -> np.ndarray:
+        """``base`` (a copy of one model field) with every entry the evolution binds set to its
+        value at α, by exactly the rule :meth:`apply` writes. For readers such as the viewer,
+        which need a field's value at some α without touching a model."""
+        alpha = self.space.validate(alpha)
+        out = np.array(base, dtype=np.float64, copy=True)
+        for name, log, flat, params, src, span in self._writes:
+            if name == field:
+                value = src + alpha[params] * span
+                out.reshape(-1)[flat] = np.exp(value) if log else value
+        return out
+
+    def bound_elements(self, field: str) -> set[int]:
+        """Ids of the elements (rows) of ``field`` that some parameter binds."""
+        arr = getattr(self.model, field)
+        width = arr.shape[1] if arr.ndim == 2 else 1
+        return {int(f) // width for name, _, flat, *_ in self._writes if name == field for f in flat}
+
     def apply(self, alpha: np.ndarray, *, validated: bool = False) -> None:
         alpha = alpha if validated else self.space.validate(alpha)
         m = self.model

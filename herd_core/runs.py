@@ -159,13 +159,22 @@ class RunDir:
         return run
 
     @classmethod
-    def open(cls, path: str | Path) -> RunDir:
+    def read_only(cls, path: str | Path) -> RunDir:
+        """An existing run folder, checked, for readers (the explorer): nothing is written,
+        so a run may be read while it is still going on."""
         run = cls(path)
         if not run.config_path.is_file():
             raise FileNotFoundError(f"{run.path} is not a herd run folder (no config.json)")
         cfg = read_json(run.config_path)
         if cfg.get("format") != FORMAT:
             raise ValueError(f"{run.config_path}: not a herd run (format {cfg.get('format')!r})")
+        return run
+
+    @classmethod
+    def open(cls, path: str | Path) -> RunDir:
+        """An existing run folder, ready to be resumed (sub-folders made, interrupted temp
+        files removed)."""
+        run = cls.read_only(path)
         run.phases_dir.mkdir(exist_ok=True)
         run.checkpoint_dir.mkdir(exist_ok=True)
         run.metrics_path.touch()

@@ -79,7 +79,6 @@ from herd_core.deps import (
     step_direction,
 )
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.rl.gae import batch_targets
 from herd_core.runs import RunDir, rng_from_state, rng_state
 from herd_core.sampler import HORIZON, REWARDS, Batch
 
@@ -464,7 +463,7 @@ class _Loop:
         self.commit(record)
 
     def step_train(self, final: bool) -> None:
-        from herd_core.rl.npg import npg_update
+        from herd_core.rl.iteration import npg_iteration
 
         cfg, s = self.cfg, self.s
         n = cfg.batch_episodes
@@ -480,22 +479,10 @@ class _Loop:
             threshold = cfg.q
         batch = self.simulate(robots, self.seeds(n), deterministic=False)
         t0 = time.perf_counter()
-        obs, steps = batch.obs, batch.steps
-        # V(s_t) for every row plus V(s_T) after each path's last action, in one call
-        last_obs = np.stack([p.last_obs for p in batch.paths])
-        last_t = np.array([p.length for p in batch.paths])
-        values_all = self.baseline.predict(np.vstack([obs, last_obs]),
-                                           np.concatenate([steps, last_t]))
-        values, last_values = values_all[:obs.shape[0]], values_all[obs.shape[0]:]
-        paths, start = [], 0
-        for p, lv in zip(batch.paths, last_values, strict=True):
-            paths.append({"rewards": p.rewards, "values": values[start:start + p.length],
-                          "terminated": p.terminated, "last_value": float(lv)})
-            start += p.length
-        adv, returns = batch_targets(paths, cfg.gamma, cfg.gae_lambda)
         npg_cfg = dataclasses.replace(self.npg_base, seed=s["train_iters"])
-        self.policy, stats = npg_update(self.policy, obs, batch.act, adv, npg_cfg)
-        fit = self.baseline.fit(obs, steps, returns, seed=int(self.rng.integers(_SEED_HIGH)))
+        update = npg_iteration(self.policy, self.baseline, batch, npg_cfg,
+                               fit_seed=int(self.rng.integers(_SEED_HIGH)))
+        self.policy, stats, fit = update.policy, update.stats, update.fit
         update_time = time.perf_counter() - t0
         s["e"] += 1
         s["train_iters"] += 1

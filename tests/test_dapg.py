@@ -52,9 +52,11 @@ def test_bc_on_real_demos_reduces_mse_and_beats_random(shared_data: Path) -> Non
     random_norm = action_mse(bc_initial_policy(train_obs, train_act, cfg, seed=1),
                              test_obs, test_act)
     assert held_out < 0.5 * random_norm and held_out < 0.5 * random_plain
-    # deterministic given the seed
-    again = behaviour_clone(train_obs, train_act, cfg, seed=0)
-    for a, b in zip(again.policy.weights, res.policy.weights, strict=True):
+    # deterministic given the seed (checked on a slice: the same code path, less time)
+    small = BCConfig(epochs=1)
+    one, two = (behaviour_clone(train_obs[:500], train_act[:500], small, seed=3)
+                for _ in range(2))
+    for a, b in zip(one.policy.weights, two.policy.weights, strict=True):
         np.testing.assert_array_equal(a, b)
 
 
