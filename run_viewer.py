@@ -73,7 +73,7 @@ def load_source(args: argparse.Namespace) -> Source:
     env = make_env(args.task, args.robot)
     env.reset(seed=0)
     unwrapped = env.unwrapped
-    zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+    zero = np.zeros(env.action_space.shape or (0,), dtype=env.action_space.dtype)
 
     def step(model: mujoco.MjModel, data: mujoco.MjData) -> None:
         _, _, terminated, truncated, _ = env.step(zero)

@@ -70,7 +70,7 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
     loaded = None
     if kind == "replay":
         loaded = load_policy_file(policy)  # type: ignore[arg-type]
-        check_policy_fits(loaded, env.observation_space.shape[0], env.action_space.shape[0],
+        check_policy_fits(loaded, env.task.obs_dim, env.task.act_dim,
                           task)
         env.set_alpha(np.full(env.space.dim, float(alpha)))
     obs, _ = env.reset(seed=seed)

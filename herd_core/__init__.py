@@ -12,7 +12,15 @@ Public API (imported lazily so that ``import herd_core`` stays cheap):
 from __future__ import annotations
 
 from importlib import import_module
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the names, for readers and type checkers; imported lazily at run time
+    from herd_core.assembly.model import compile_model, evolution_space, export_mjcf
+    from herd_core.dapg_pickle import load_dapg_policy
+    from herd_core.env import HerdEnv, make_env, register_envs
+    from herd_core.evaluation import evaluate
+    from herd_core.evolution import EvolutionSpace
+    from herd_core.policy import GaussianMLPPolicy
 
 __version__ = "0.1.0"
 
@@ -32,7 +40,9 @@ _EXPORTS = {
     "EvolutionSpace": "herd_core.evolution",
 }
 
-__all__ = ["ROBOTS", "TASKS", *_EXPORTS]
+__all__ = ["ROBOTS", "TASKS", "evolution_space", "compile_model", "export_mjcf", "make_env",
+           "HerdEnv", "register_envs", "load_dapg_policy", "GaussianMLPPolicy", "evaluate",
+           "EvolutionSpace"]
 
 
 def __getattr__(name: str) -> Any:
