@@ -174,7 +174,7 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     arm_spec, arm_info = targets.arm_spec(robot)
     base_pos, base_yaw = placement.BASE_POSE[(task_name, robot)]
     frame = scene.worldbody.add_frame(pos=base_pos, quat=_yaw_quat(base_yaw))
-    frame.attach_body(arm_spec.body(arm_info.root_body), "", "")
+    targets.attach_unprefixed(frame, arm_spec.body(arm_info.root_body))
     gains = SERVO_GAINS[robot]
     for name, kp, kv, (lo, hi) in zip(arm_info.actuator_names, gains["kp"], gains["kv"],
                                       arm_info.torque_limits, strict=True):
@@ -202,7 +202,7 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     fa.quat = [1, 0, 0, 0]
     mount = scene.body(arm_info.ee_body).add_frame(pos=mount_pos, quat=mount_quat)
     _drop_shared_assets(scene, hand)
-    mount.attach_body(fa, "", "")
+    targets.attach_unprefixed(mount, fa)
     hand_bodies = tuple(_subtree(scene.body("forearm")))
 
     # -- the gripper, split over palm and knuckles ---------------------------------------------
@@ -212,7 +212,7 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     gripper_in_palm = _mul(_inv(*m_pose), g_pose)   # F_g = M⁻¹·G: palm = flange·M at α = 1
 
     # Part poses relative to the gripper root, from a compile of the gripper alone.
-    gm = g_spec.copy().compile()
+    gm = targets.compile_quietly(g_spec.copy())
     gd = mujoco.MjData(gm)
     mujoco.mj_kinematics(gm, gd)
     root_pose = _body_world_pose(gm, gd, g_info.root_body)
@@ -223,7 +223,7 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         base_only.delete(base_only.body(fb))
     palm_frame = scene.body("palm").add_frame(pos=gripper_in_palm[0],
                                               quat=_quat_from_mat(gripper_in_palm[1]))
-    palm_frame.attach_body(base_only.body(g_info.root_body), "", "")
+    targets.attach_unprefixed(palm_frame, base_only.body(g_info.root_body))
     part_bodies: dict[str, tuple[str, ...]] = {"base": tuple(_subtree(scene.body(g_info.root_body)))}
     knuckle_targets: dict[str, np.ndarray] = {}
     for f, fb in finger_map.items():
@@ -246,8 +246,8 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         for sensor in list(finger_src.sensors):
             finger_src.delete(sensor)
         _drop_shared_assets(scene, finger_src)
-        knuckle.add_frame(pos=rel[0], quat=_quat_from_mat(rel[1])).attach_body(
-            finger_src.body(fb), "", "")
+        targets.attach_unprefixed(knuckle.add_frame(pos=rel[0], quat=_quat_from_mat(rel[1])),
+                                  finger_src.body(fb))
         part_bodies[f] = tuple(_subtree(scene.body(fb)))
 
     # Name the gripper's anonymous (visual) geoms, so the evolution and the viewer can address them.
@@ -312,7 +312,7 @@ def _polish_home(scene: mujoco.MjSpec, joints, h_pose, q0: np.ndarray) -> np.nda
     """The home posture to machine precision: the tabled one (4-6 digits) polished by IK."""
     from herd_core.kinematics import solve_pose_ik
 
-    model = scene.compile()
+    model = targets.compile_quietly(scene)
     quat = _quat_from_mat(h_pose[1])
     q, pos_err, rot_err = solve_pose_ik(model, mujoco.MjData(model), joints, "forearm",
                                         h_pose[0], quat, q0)

@@ -17,6 +17,7 @@ import numpy as np
 
 from herd_core.assembly.build import build_assembly, check_robot
 from herd_core.assembly.parameters import build_space
+from herd_core.assembly.targets import compile_quietly
 from herd_core.evolution import EvolutionSpace, InPlaceEvolver
 from herd_core.tasks import make_task
 
@@ -52,7 +53,7 @@ def evolution_space(robot: str, task: str = "door") -> EvolutionSpace:
 @cache
 def _pristine_model(task: str, robot: str) -> mujoco.MjModel:
     asm = build_assembly(task, robot)
-    model = asm.spec.compile()
+    model = compile_quietly(asm.spec)
     settle(model)
     return model
 
@@ -62,7 +63,7 @@ def compile_model(task: str, robot: str, alpha=None) -> mujoco.MjModel:
     asm = build_assembly(task, robot)
     space = _space(task, robot)
     space.apply_to_spec(asm.spec, space.validate(alpha))
-    model = asm.spec.compile()
+    model = compile_quietly(asm.spec)
     settle(model)
     return model
 
@@ -73,7 +74,7 @@ def export_mjcf(task: str, robot: str, alpha, path: str | Path) -> Path:
     space = _space(task, robot)
     space.apply_to_spec(asm.spec, space.validate(alpha))
     spec = asm.spec
-    spec.compile()  # validates before writing
+    compile_quietly(spec)  # validates before writing
     # Make every asset path absolute so the file stands alone.
     base = Path(spec.modelfiledir)
     for items, folder in ((spec.meshes, spec.meshdir), (spec.textures, spec.texturedir)):

@@ -38,6 +38,7 @@ from collections.abc import Iterable
 import mujoco
 import numpy as np
 
+from herd_core.assembly.targets import compile_quietly
 from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding, SwitchBinding
 
 MESH_COLLISION_THRESHOLD = 0.5  # a part's mesh hulls collide once it has grown half-way
@@ -100,7 +101,7 @@ class _Reader:
 
     def __init__(self, spec: mujoco.MjSpec):
         self.spec = spec
-        self.model = spec.copy().compile()
+        self.model = compile_quietly(spec.copy())
 
     def geom_pos_scaled(self, geom: str, factor: float, *, grow: bool = False) -> FieldBinding:
         """Scale a geom's offset in its body by ``factor`` (or grow it from ``factor`` to 1).
