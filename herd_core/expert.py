@@ -51,12 +51,13 @@ import dataclasses
 import hashlib
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from herd_core.config import JsonConfig
 from herd_core.dapg import BCConfig, DAPGWeights, demo_arrays
 from herd_core.demos.glove import GloveDemo, load_glove_demos
 from herd_core.policy import GaussianMLPPolicy
@@ -92,7 +93,7 @@ def dapg_rewards(task: str, path) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class ExpertConfig:
+class ExpertConfig(JsonConfig):
     """Everything an expert run depends on. Defaults: hand_dapg's DAPG config, DAPG paper λ."""
 
     task: str = "door"
@@ -166,22 +167,6 @@ class ExpertConfig:
 
     def dapg_weights(self) -> DAPGWeights:
         return DAPGWeights(lam0=self.lam0, lam1=self.lam1, scale=self.demo_scale)
-
-    def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["policy_hidden"], d["value_hidden"] = list(self.policy_hidden), list(self.value_hidden)
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> ExpertConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown ExpertConfig fields: {', '.join(sorted(unknown))}")
-        return cls(**d)
-
-    def replace(self, **changes: Any) -> ExpertConfig:
-        return dataclasses.replace(self, **changes)
 
 
 @dataclass(frozen=True)

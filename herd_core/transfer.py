@@ -64,12 +64,13 @@ import contextlib
 import dataclasses
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
+from herd_core.config import JsonConfig
 from herd_core.deps import (
     beta_schedule,
     estimate_jacobian,
@@ -92,7 +93,7 @@ _SEED_HIGH = 2**31 - 1
 
 
 @dataclass(frozen=True)
-class TransferConfig:
+class TransferConfig(JsonConfig):
     """Everything a transfer run depends on; defaults are the paper's (table 5)."""
 
     task: str = "door"
@@ -179,22 +180,6 @@ class TransferConfig:
             need(self.n_perturbations >= alpha_dim,
                  f"n_perturbations = {self.n_perturbations} < D = {alpha_dim}: the least-squares "
                  f"Jacobian needs at least as many perturbations as evolution parameters")
-
-    def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["policy_hidden"], d["value_hidden"] = list(self.policy_hidden), list(self.value_hidden)
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> TransferConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown TransferConfig fields: {', '.join(sorted(unknown))}")
-        return cls(**d)
-
-    def replace(self, **changes: Any) -> TransferConfig:
-        return dataclasses.replace(self, **changes)
 
 
 @dataclass(frozen=True)
