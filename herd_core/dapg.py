@@ -32,9 +32,11 @@ and mjrl's ``algos/behavior_cloning.py`` / ``algos/dapg.py``:
    weighting makes the demo term dominate. The dense reward's success bonuses give the whitened
    advantages a heavy tail (max Â ≈ 12-33 once a few episodes move the door), so w_k ≈ 0.7-2.4
    and |g_demo| ≈ 3-10 |g_RL|; the batch return stayed flat (-56 → -54) over 14 iterations.
-   With mjrl's weighting (``scale="unit"``, λ₀ = 0.01) the RL term leads and the return rose
-   from -56 to +745 by iteration 50. ``herd expert`` keeps the paper's values as defaults
-   (documented, and what DAPG specifies); pass ``--demo-scale unit --lam0 0.01`` for mjrl's.
+   With mjrl's weighting (``scale="unit"``, λ₀ = 0.01) the RL term leads: the return rose
+   from -56 to +745 by iteration 50 and +2946 by iteration 150, and the policy reached 86 %
+   (100 iterations) and 99 % (150 iterations) over the 100-episode protocol (BC alone: 0 %).
+   ``herd expert`` keeps the paper's values as defaults (documented, and what DAPG specifies);
+   pass ``--demo-scale unit --lam0 0.01`` for mjrl's.
 
    The Fisher matrix is that of the RL batch only (as in mjrl), and the step is normalised:
    θ ← θ + sqrt(δ / gᵀF⁻¹g) F⁻¹g with δ = ``step_size`` (0.05 in hand_dapg's DAPG config;
