@@ -6,7 +6,10 @@ and saves what viser's scene serializer captured:
 
 * ``kind="sweep"``: the robot morphs from the source (α = 0) to the target (α = 1) along the
   diagonal α = a·1, in its home posture (kinematics only, no physics), with an α label;
-* ``kind="replay"``: a policy runs one episode at a fixed α (the physics of that robot).
+* ``kind="replay"``: a policy runs one episode at a fixed α (the physics of that robot);
+* ``kind="demo"``: a retargeted visual demonstration (``herd_core.demos.retarget``) played
+  state by state at its own frame rate on the ADROIT hand, with the human's hand joints as red
+  spheres when the source demonstration is given too.
 
 ``STEM.viser`` plays in viser's client (``viser-build-client --out-dir DIR`` copies it, then
 open ``DIR/index.html?playbackPath=STEM.viser`` from any static file server), ``STEM.html``
@@ -27,7 +30,7 @@ import viser
 from app.morph import MeshMorph, collision_standins, rigid_mesh_geoms
 from app.scene import MujocoScene, SceneConfig
 
-KINDS = ("sweep", "replay")
+KINDS = ("sweep", "replay", "demo")
 
 
 @dataclass(frozen=True)
@@ -49,12 +52,15 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
            kind: str = "sweep", frames: int = 30, fps: float = 10.0, hold: float = 1.0,
            policy: str | Path | None = None, alpha: float = 0.0, seed: int = 0,
            steps: int = 200, every: int = 2, max_faces: int | None = 1000,
-           stem: str | None = None, html: bool = True) -> Recording:
+           stem: str | None = None, html: bool = True, demo: str | Path | None = None,
+           visual_demo: str | Path | None = None) -> Recording:
     """Write ``STEM.viser`` (and ``STEM.html``) into ``out_dir``; returns their paths.
 
     Sweep: ``frames`` robots from α = 0 to 1 shown at ``fps``, the last held ``hold`` s.
     Replay: ``steps`` env steps of ``policy`` on F(α·1) from scene seed ``seed``, every
-    ``every``-th step recorded, played in real time.
+    ``every``-th step recorded, played in real time. Demo: every ``every``-th state of the
+    retargeted demonstration ``demo`` (.npz), at the demonstration's fps; ``visual_demo`` (its
+    source sequence) adds the human joints.
     """
     import herd_core
     from app.replay import check_policy_fits, load_policy_file
@@ -63,6 +69,23 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
         raise ValueError(f"unknown kind {kind!r}; valid: {', '.join(KINDS)}")
     if kind == "replay" and policy is None:
         raise ValueError("a replay recording needs a policy file")
+    states = human = None
+    if kind == "demo":
+        if demo is None:
+            raise ValueError("a demo recording needs a retargeted demonstration (.npz)")
+        from herd_core.demos.retarget import RetargetResult
+
+        retargeted = RetargetResult.load(demo)
+        states = retargeted
+        if visual_demo is not None:
+            from herd_core.demos.visual import load_visual_demo
+
+            source = load_visual_demo(visual_demo)
+            if source.length != retargeted.length:
+                raise ValueError(f"{visual_demo} has {source.length} frames, the retargeted "
+                                 f"demonstration {retargeted.length}")
+            w = retargeted.world_from_frame
+            human = source.hand_joints @ w[:3, :3].T + w[:3, 3]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stem = stem or f"{kind}_{task}_{robot}"
@@ -92,7 +115,8 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
             label.text = text
 
         show(f"{robot}: α = 0 (ADROIT)" if kind == "sweep" else
-             f"{robot}, α = {alpha:.2f}: {Path(str(policy)).name}")
+             f"{robot}, α = {alpha:.2f}: {Path(str(policy)).name}" if kind == "replay" else
+             f"retargeted demonstration: {Path(str(demo)).name}")
         # Two serializers: serialize() may run once and as_html() calls it.
         sers = [server.get_scene_serializer() for _ in range(2 if html else 1)]
         n = 0
@@ -104,6 +128,25 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
                 show(f"{robot}: α = {a:.2f}·1" + (" (target)" if k == frames - 1 else ""))
                 for s in sers:
                     s.insert_sleep(dt if k < frames - 1 else hold)
+                n += 1
+        elif kind == "demo":
+            assert states is not None
+            dt = every / states.fps
+            joints = None
+            if human is not None:
+                joints = server.scene.add_batched_meshes_simple(
+                    "/human_joints", *_sphere(0.006), batched_positions=human[0],
+                    batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (human.shape[1], 1)),
+                    batched_colors=(220, 40, 40))
+            for t in range(0, states.length, every):
+                env.reset(seed=seed, options={"start": {
+                    "hand_qpos": states.hand_qpos[t], "object_pose": states.object_pose[t]}})
+                if joints is not None and human is not None:
+                    joints.batched_positions = human[t]
+                show(f"retargeted demonstration: frame {t + 1} / {states.length}, keypoint "
+                     f"error {states.keypoint_error_mm[t]:.1f} mm")
+                for s in sers:
+                    s.insert_sleep(dt)
                 n += 1
         else:
             dt = every * model.opt.timestep * _frame_skip()
@@ -125,11 +168,18 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
         if html:
             html_path = out / f"{stem}.html"
             html_path.write_text(sers[1].as_html(), encoding="utf-8")
-        duration = (frames - 1) / fps + hold if kind == "sweep" else n * dt
+        duration = (frames - 1) / fps + hold if kind == "sweep" else n * dt  # type: ignore[possibly-undefined]
         return Recording(viser_path, html_path, n, float(duration))
     finally:
         server.stop()
         env.close()
+
+
+def _sphere(radius: float) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=1, radius=radius)
+    return np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32)
 
 
 def _frame_skip() -> int:
@@ -150,7 +200,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=float, default=0.0, help="replay: the robot α·1")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=200, help="replay: env steps")
-    p.add_argument("--every", type=int, default=2, help="replay: record every n-th step")
+    p.add_argument("--every", type=int, default=2,
+                   help="replay: record every n-th step; demo: every n-th frame")
+    p.add_argument("--demo", type=Path, default=None,
+                   help="demo: the retargeted demonstration (.npz; task ycb:<object>@FILE)")
+    p.add_argument("--visual-demo", type=Path, default=None,
+                   help="demo: its source sequence, to show the human's hand joints")
     p.add_argument("--max-faces", type=int, default=1000,
                    help="decimate meshes above this many faces (0: keep all)")
     p.add_argument("--no-html", action="store_true", help="write only the .viser file")
@@ -167,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
     rec = record(args.task, args.robot, args.out, kind=args.kind, frames=args.frames,
                  fps=args.fps, policy=args.policy, alpha=args.alpha, seed=args.seed,
                  steps=args.steps, every=args.every, max_faces=args.max_faces or None,
-                 stem=args.stem, html=not args.no_html)
+                 stem=args.stem, html=not args.no_html, demo=args.demo,
+                 visual_demo=args.visual_demo)
     for p in (rec.viser_path, rec.html_path):
         if p is not None:
             print(f"wrote {p} ({p.stat().st_size / 1e3:.0f} kB)")

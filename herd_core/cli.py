@@ -179,8 +179,10 @@ def _transfer_run(args: argparse.Namespace) -> int:
 
 # -- eval ---------------------------------------------------------------------------------------
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True)
-    p.add_argument("--robot", required=True)
+    p.add_argument("--task", required=True,
+                   help="door | hammer | relocate | ycb:<object>@<retarget.npz>")
+    p.add_argument("--robot", required=True,
+                   help="sawyer | jaco (an assembly at --alpha) | adroit (the hand alone)")
     p.add_argument("--policy", type=Path, required=True, help="DAPG pickle or herd .npz")
     p.add_argument("--alpha", default="0",
                    help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file")

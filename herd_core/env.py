@@ -19,6 +19,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 
 from herd_core.assembly.model import EvolvableModel
+from herd_core.assembly.source import SOURCE_ROBOT, SourceHandModel
 from herd_core.control import GRASP_ACTUATORS, AdroitArmKinematics, EndEffectorController
 from herd_core.tasks import FRAME_SKIP, HORIZON, make_task
 
@@ -38,7 +39,8 @@ class HerdEnv(gym.Env):
         self.robot = robot
         self.reward_type = reward
         self.render_mode = render_mode
-        self.evolvable = EvolvableModel(task, robot)
+        self.evolvable = SourceHandModel(task) if robot == SOURCE_ROBOT else \
+            EvolvableModel(task, robot)
         self.model = self.evolvable.model
         self.data = mujoco.MjData(self.model)
         self.task.bind(self.model)
@@ -60,6 +62,7 @@ class HerdEnv(gym.Env):
         asm = self.evolvable.assembly
         jid = lambda n: m.joint(n).id  # noqa: E731
         self._hand_qadr = np.array([m.jnt_qposadr[jid(j)] for j in self.task.hand_joints])
+        self._hand_dadr = np.array([m.jnt_dofadr[jid(j)] for j in self.task.hand_joints])
         self._hand_act = np.array([m.actuator(a).id for a in self.task.actuators])
         # Actions keep the source robot's meaning: targets in the α = 0 ctrlranges.
         src = np.array([m.actuator_ctrlrange[i] for i in self._hand_act])
@@ -69,6 +72,10 @@ class HerdEnv(gym.Env):
         self._arm_slice = slice(0, n_arm)
         self._adroit_arm_jnt = np.array([jid(j) for j in self.task.arm_joints])
         self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
+        self.controller: EndEffectorController | None = None
+        if asm is None:   # the ADROIT hand alone: its arm joints are actuated as in gym
+            self._servo_act = np.zeros(0, dtype=int)
+            return
         self._robot_jnt = np.array([jid(j) for j in asm.arm.joints])
         self._robot_act = np.array([m.actuator(a).id for a in asm.arm.actuators])
         self._servo_act = np.array([m.actuator(s.actuator).id for s in asm.gripper.servos if s.actuator])
@@ -114,9 +121,47 @@ class HerdEnv(gym.Env):
             self.task.set_scene(self.model, self._scene)
         else:
             self._scene = self.task.randomize(self.model, self._np_random)
+        if options and options.get("start") is not None:
+            self._set_start(options["start"])
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
         return self._observe(), {"scene": {k: v.copy() for k, v in self._scene.items()}}
+
+    def hand_qpos(self) -> np.ndarray:
+        """The hand's joint values now, gym order (the arm joints as the simulator has them)."""
+        return self.data.qpos[self._hand_qadr].copy()
+
+    def action_for_targets(self, q: np.ndarray) -> np.ndarray:
+        """The (unclipped) actions whose hand joint targets are ``q`` (..., act_dim)."""
+        return (np.asarray(q, dtype=np.float64) - self._act_mid) / self._act_rng
+
+    def _set_start(self, start: dict[str, Any]) -> None:
+        """Start from a demonstration state: ``hand_qpos``/``hand_qvel`` (gym order) and the
+        object's world ``object_pose`` (pos + quat wxyz) / ``object_vel`` (linear, angular).
+
+        Only the source robot (α = 0) carries the hand's arm joints as free joints, so only
+        there is a hand state of the demonstration a state of this robot."""
+        if np.any(self.evolvable.alpha != 0.0):
+            raise ValueError("episodes can start from a demonstration state only at alpha = 0 "
+                             "(the ADROIT hand); this env is evolved")
+        set_object = getattr(self.task, "set_object_state", None)
+        if set_object is None:
+            raise ValueError(f"task {self.task.name!r} has no demonstration states to start from")
+        missing = [k for k in ("hand_qpos", "object_pose") if k not in start]
+        if missing:
+            raise ValueError(f"a start state needs {', '.join(missing)} (has {', '.join(start)})")
+        n = self.task.act_dim
+        sizes = {"hand_qpos": n, "hand_qvel": n, "object_pose": 7, "object_vel": 6}
+        values = {}
+        for key, size in sizes.items():
+            v = np.asarray(start.get(key, np.zeros(size)), dtype=np.float64).reshape(-1)
+            if v.shape != (size,) or not np.isfinite(v).all():
+                raise ValueError(f"start[{key!r}] must be {size} finite numbers, got shape {v.shape}")
+            values[key] = v
+        m, d = self.model, self.data
+        d.qpos[self._hand_qadr] = values["hand_qpos"]
+        d.qvel[self._hand_dadr] = values["hand_qvel"]
+        set_object(m, d, values["object_pose"], values["object_vel"])
 
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
@@ -136,6 +181,8 @@ class HerdEnv(gym.Env):
         m, d = self.model, self.data
         q_cmd = self._act_mid + a * self._act_rng
         d.ctrl[self._hand_act] = q_cmd     # MuJoCo clamps to each joint's current ctrlrange
+        if self.controller is None:
+            return
         arm_cmd = q_cmd[self._arm_slice]
         arm_rng = m.jnt_range[self._adroit_arm_jnt]
         arm_servo = np.clip(arm_cmd, arm_rng[:, 0], arm_rng[:, 1])
@@ -149,7 +196,8 @@ class HerdEnv(gym.Env):
 
     def _observe(self) -> np.ndarray:
         hand_q = self.data.qpos[self._hand_qadr].copy()
-        hand_q[self._arm_slice] = self.controller.effective_arm_q(self.data, self._forearm)
+        if self.controller is not None:
+            hand_q[self._arm_slice] = self.controller.effective_arm_q(self.data, self._forearm)
         return self.task.observe(self.model, self.data, hand_q)
 
     def render(self):
@@ -168,7 +216,9 @@ class HerdEnv(gym.Env):
 
 def make_env(task: str, robot: str, *, alpha=None, seed: int | None = None,
              reward: str = "sparse") -> HerdEnv:
-    """The environment of ``task`` on ``robot`` at α (the source robot when omitted)."""
+    """The environment of ``task`` on ``robot`` at α (the source robot when omitted).
+
+    ``robot="adroit"`` is the ADROIT hand alone in gym's scene (no evolution, D = 0)."""
     return HerdEnv(task=task, robot=robot, alpha=alpha, seed=seed, reward=reward)
 
 
@@ -178,7 +228,7 @@ def register_envs() -> None:
     from herd_core.tasks import TASKS
 
     for task in TASKS:
-        for robot in ROBOTS:
+        for robot in (*ROBOTS, SOURCE_ROBOT):
             env_id = f"herd/{task.capitalize()}{robot.capitalize()}-v0"
             if env_id not in gym.registry:
                 gym.register(id=env_id, entry_point="herd_core.env:HerdEnv",

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from herd_core.config import JsonConfig
+from herd_core.curriculum import DemoStates, ReverseCurriculum
 from herd_core.dapg import BCConfig, DAPGWeights, demo_arrays
 from herd_core.demos.glove import GloveDemo, load_glove_demos
 from herd_core.policy import GaussianMLPPolicy
@@ -78,7 +79,7 @@ def _palm_object_distance(task: str, obs: np.ndarray) -> np.ndarray:
         return np.linalg.norm(obs[:, 35:38], axis=1)
     if task == "hammer":
         return np.linalg.norm(obs[:, 33:36] - obs[:, 36:39], axis=1)
-    if task == "relocate":
+    if task == "relocate" or task.startswith("ycb:"):
         return np.linalg.norm(obs[:, 30:33], axis=1)
     raise ValueError(f"no DAPG reward for task {task!r}")
 
@@ -97,8 +98,11 @@ class ExpertConfig(JsonConfig):
     """Everything an expert run depends on. Defaults: hand_dapg's DAPG config, DAPG paper λ."""
 
     task: str = "door"
-    robot: str = "sawyer"            # the assembly whose α = 0 (the ADROIT hand) is trained on
+    robot: str = "sawyer"            # where the ADROIT hand is trained: "adroit" (gym's scene,
+                                     # the hand alone) or the assembly whose α = 0 it is
     demos: str = ""                  # demonstration pickle (Hand Manipulation Suite format)
+    visual_demo: str = ""            # or: a visual demonstration (DexYCB / DexMV folder, or
+                                     # its retargeted .npz) for a ycb:<object> task
     seed: int = 0
     # -- behaviour cloning (hand_dapg bc_*) --
     bc_epochs: int = 5
@@ -121,6 +125,10 @@ class ExpertConfig(JsonConfig):
     eval_episodes: int = 25          # eval_rollouts
     eval_every: int = 5
     stop_success: float | None = None   # end early once an evaluation reaches this rate
+    # -- reverse curriculum (visual demonstrations; herd_core.curriculum) --
+    curriculum_stage_frames: int = 10   # demo frames per stage
+    curriculum_bridge_stages: int = 3   # demo's first hand pose -> the task's reset pose
+    curriculum_advance: float = 0.8     # training-batch success rate that moves a stage back
     # -- runtime --
     workers: int = 2
     envs_per_worker: int = 4
@@ -138,9 +146,22 @@ class ExpertConfig(JsonConfig):
             if not ok:
                 raise ValueError(message)
 
-        need(self.task in TASKS, f"unknown task {self.task!r}; valid: {', '.join(TASKS)}")
-        need(self.robot in ROBOTS, f"unknown robot {self.robot!r}; valid: {', '.join(ROBOTS)}")
-        need(bool(self.demos), "demos: a demonstration file is required")
+        from herd_core.tasks.ycb import is_ycb_task, parse_ycb_task
+
+        if self.visual_demo:
+            need(is_ycb_task(self.task) and "@" not in self.task,
+                 f"a visual demonstration needs a ycb:<object> task, got {self.task!r}")
+            parse_ycb_task(self.task)
+            need(not self.demos, "give either demos (glove) or visual_demo, not both")
+        else:
+            need(self.task in TASKS, f"unknown task {self.task!r}; valid: {', '.join(TASKS)}"
+                 + (" (a ycb: task learns from --visual-demo)" if is_ycb_task(self.task) else ""))
+            need(bool(self.demos), "demos: a demonstration file is required")
+        need(self.robot in (*ROBOTS, "adroit"),
+             f"unknown robot {self.robot!r}; valid: {', '.join(ROBOTS)}, adroit (the hand alone)")
+        need(self.curriculum_stage_frames >= 1, "curriculum_stage_frames must be >= 1")
+        need(self.curriculum_bridge_stages >= 0, "curriculum_bridge_stages must be >= 0")
+        need(0 < self.curriculum_advance <= 1, "curriculum_advance must lie in (0, 1]")
         need(self.reward in EXPERT_REWARDS,
              f"unknown reward {self.reward!r}; valid: {', '.join(EXPERT_REWARDS)}")
         need(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
@@ -214,10 +235,12 @@ def _sha256(path: str | Path) -> str:
 class _ExpertLoop:
     def __init__(self, cfg: ExpertConfig, sampler, run: RunDir | None,
                  demo_obs: np.ndarray, demo_act: np.ndarray,
-                 progress: Callable[[dict], None] | None) -> None:
+                 progress: Callable[[dict], None] | None,
+                 curriculum: ReverseCurriculum | None = None) -> None:
         from herd_core.rl.npg import NPGConfig
 
         self.cfg, self.sampler, self.run, self.progress = cfg, sampler, run, progress
+        self.curriculum = curriculum
         self.demo_obs, self.demo_act = demo_obs, demo_act
         self.alpha = np.zeros(sampler.alpha_dim)
         self.npg = NPGConfig(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, step_size=cfg.step_size)
@@ -232,7 +255,8 @@ class _ExpertLoop:
         self.baseline = None
         self.s: dict[str, Any] = dict(stage="bc", k=0, step=0, sim_episodes=0, env_steps=0,
                                       train_iters=0, evaluations=0, last_success_rate=None,
-                                      last_eval_k=None, bc_success_rate=None, metrics_bytes=0, wall_time=0.0)
+                                      last_eval_k=None, bc_success_rate=None, metrics_bytes=0,
+                                      wall_time=0.0, curriculum_stage=0)
 
     def restore(self, state: dict, policy: GaussianMLPPolicy, baseline: dict) -> None:
         from herd_core.rl.baseline import MLPBaseline
@@ -241,6 +265,7 @@ class _ExpertLoop:
         self.rng = rng_from_state(s.pop("rng"))
         for key in ("format", "policy", "baseline"):
             s.pop(key, None)
+        s.setdefault("curriculum_stage", 0)
         self.s = s
         self.policy = policy
         self.baseline = MLPBaseline.from_state_dict(baseline)
@@ -265,18 +290,30 @@ class _ExpertLoop:
             self.progress(record)
 
     # simulation --------------------------------------------------------------------------
-    def simulate(self, n: int, deterministic: bool) -> Batch:
+    @property
+    def on_task(self) -> bool:
+        """Whether episodes start from the task's own initial state (always, without a
+        curriculum; at its last stage with one)."""
+        c = self.curriculum
+        return c is None or c.is_final(int(self.s["curriculum_stage"]))
+
+    def simulate(self, n: int, deterministic: bool, from_task: bool = False) -> Batch:
         assert self.policy is not None
         seeds = self.rng.integers(0, _SEED_HIGH, size=n)
         reward = "dense" if self.cfg.reward == "dapg" else self.cfg.reward
+        starts = None
+        if self.curriculum is not None and not from_task:
+            starts = self.curriculum.starts(int(self.s["curriculum_stage"]), self.rng, n)
         batch = self.sampler.sample(self.policy, np.tile(self.alpha, (n, 1)), seeds,
-                                    deterministic, reward, horizon=self.cfg.horizon)
+                                    deterministic, reward, horizon=self.cfg.horizon,
+                                    starts=starts)
         self.s["sim_episodes"] += batch.episodes
         self.s["env_steps"] += batch.env_steps
         return batch
 
     def evaluate(self) -> float:
-        batch = self.simulate(self.cfg.eval_episodes, deterministic=True)
+        """Deterministic episodes from the task's real initial state (never a curriculum's)."""
+        batch = self.simulate(self.cfg.eval_episodes, deterministic=True, from_task=True)
         self.s["evaluations"] += 1
         self.s["last_success_rate"] = batch.success_rate
         self.s["last_eval_k"] = self.s["k"]   # DAPG iterations behind the evaluated policy
@@ -339,11 +376,19 @@ class _ExpertLoop:
         s["k"] = k + 1
         s["train_iters"] += 1
         rate = None
+        stage = int(s["curriculum_stage"])
+        trained_on_task = self.on_task
         # On the schedule only (not "also at the last iteration"): a run extended on resume
         # must evaluate exactly where a run with the larger budget from the start did.
-        if s["k"] % cfg.eval_every == 0:
+        if s["k"] % cfg.eval_every == 0 and trained_on_task:
             rate = self.evaluate()
-        self.commit({"kind": "dapg", "k": k, "success_rate": rate,
+        curriculum = {}
+        if self.curriculum is not None:
+            curriculum = {"curriculum_stage": stage,
+                          "curriculum_start": self.curriculum.describe(stage)}
+            if not trained_on_task and batch.success_rate >= cfg.curriculum_advance:
+                s["curriculum_stage"] = stage + 1
+        self.commit({"kind": "dapg", "k": k, "success_rate": rate, **curriculum,
                      "batch_success_rate": batch.success_rate,
                      "batch_return": float(np.mean([r.sum() for r in rewards])),
                      "batch_sparse_return": float(np.mean([p.sparse_rewards.sum()
@@ -361,7 +406,8 @@ class _ExpertLoop:
         if s["stage"] == "bc":
             return None
         rate = s["last_success_rate"]
-        if cfg.stop_success is not None and rate is not None and rate >= cfg.stop_success:
+        if cfg.stop_success is not None and rate is not None and rate >= cfg.stop_success \
+                and self.on_task:
             return "stop_success"
         return "done" if s["k"] >= cfg.iters else None
 
@@ -380,7 +426,9 @@ class _ExpertLoop:
 
 def _resolved(cfg: ExpertConfig) -> dict[str, Any]:
     d = cfg.to_json()
-    d["demos"] = str(Path(cfg.demos).resolve())
+    for key in ("demos", "visual_demo"):
+        if d[key]:
+            d[key] = str(Path(d[key]).resolve())
     return d
 
 
@@ -415,6 +463,8 @@ def train_expert(config: ExpertConfig, out_dir: str | Path | None = None, *,
 def _train(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
            stack: contextlib.ExitStack) -> ExpertResult:
     cfg.validate()
+    if cfg.visual_demo:
+        return _train_visual(cfg, out_dir, resume, progress, sampler_factory, stack)
     demos = load_demos(cfg.task, cfg.demos)
     demos_sha = _sha256(cfg.demos)
     demo_obs, demo_act = demo_arrays(demos)
@@ -432,15 +482,22 @@ def _train(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
                                           "demo_pairs": int(demo_obs.shape[0])})
         stack.enter_context(run_dir.lock())
 
+    return _run_loop(cfg, cfg.task, run_dir, checkpoint, demo_obs, demo_act, None, progress,
+                     sampler_factory)
+
+
+def _run_loop(cfg: ExpertConfig, task_id: str, run_dir: RunDir | None, checkpoint,
+              demo_obs: np.ndarray, demo_act: np.ndarray, curriculum: ReverseCurriculum | None,
+              progress, sampler_factory) -> ExpertResult:
     if sampler_factory is None:
         from herd_core.sampler import Sampler
 
-        sampler = Sampler(cfg.task, cfg.robot, workers=cfg.workers, seed=cfg.seed,
+        sampler = Sampler(task_id, cfg.robot, workers=cfg.workers, seed=cfg.seed,
                           envs_per_worker=cfg.envs_per_worker)
     else:
         sampler = sampler_factory(cfg)
     try:
-        loop = _ExpertLoop(cfg, sampler, run_dir, demo_obs, demo_act, progress)
+        loop = _ExpertLoop(cfg, sampler, run_dir, demo_obs, demo_act, progress, curriculum)
         if checkpoint is not None:
             state, policy, baseline = checkpoint
             assert run_dir is not None
@@ -456,7 +513,8 @@ def _train(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
     s = loop.s
     assert loop.policy is not None
     policy = loop.policy.copy()
-    policy.meta = {"source": "herd expert (BC + DAPG)", "task": cfg.task,
+    policy.meta = {"source": "herd expert (BC + DAPG)" if curriculum is None else
+                   "herd expert (visual demonstration, reverse curriculum)", "task": cfg.task,
                    "dapg_iterations": int(s["k"])}
     result = ExpertResult(status=status, policy=policy, success_rate=s["last_success_rate"],
                           bc_success_rate=s["bc_success_rate"], sim_episodes=s["sim_episodes"],
@@ -472,5 +530,121 @@ def _train(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
                               "dapg_iterations": result.train_iters,
                               "sim_episodes": result.sim_episodes, "env_steps": result.env_steps,
                               "evaluations": result.evaluations,
+                              "curriculum_stage": s.get("curriculum_stage"),
                               "wall_time": result.wall_time}, policy)
     return result
+
+
+# -- visual demonstrations -------------------------------------------------------------------
+RETARGET_FILE = "retarget.npz"
+
+
+def _tree_sha256(path: Path) -> str:
+    """sha256 of a file, or of a folder's files (relative names and contents, sorted)."""
+    if path.is_file():
+        return _sha256(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(path)).encode())
+        h.update(_sha256(f).encode())
+    return h.hexdigest()
+
+
+def _retargeted(cfg: ExpertConfig, folder: Path) -> Path:
+    """``folder/retarget.npz`` for the run's visual demonstration: copied when the demonstration
+    is already retargeted (.npz), else read and retargeted once (kept, so a resumed run and
+    ``herd eval`` use the very same states)."""
+    from herd_core.demos.retarget import RetargetResult, retarget
+    from herd_core.demos.visual import load_visual_demo
+    from herd_core.tasks.ycb import parse_ycb_task
+
+    out = folder / RETARGET_FILE
+    if out.is_file():
+        return out
+    src = Path(cfg.visual_demo)
+    if not src.exists():
+        raise FileNotFoundError(f"visual demonstration not found: {src}")
+    if src.is_file():
+        result = RetargetResult.load(src)
+    else:
+        result = retarget(load_visual_demo(src))
+    obj, _ = parse_ycb_task(cfg.task)
+    if result.object_name != obj:
+        raise ValueError(f"the visual demonstration {src} shows {result.object_name}, "
+                         f"but the task is {cfg.task}")
+    tmp = folder / (RETARGET_FILE + ".tmp.npz")
+    result.save(tmp)
+    tmp.replace(out)
+    return out
+
+
+def demo_states(retarget_path: str | Path) -> DemoStates:
+    from herd_core.demos.retarget import RetargetResult
+
+    r = RetargetResult.load(retarget_path)
+    return DemoStates(hand_qpos=r.hand_qpos, hand_qvel=r.hand_qvel, object_pose=r.object_pose,
+                      object_vel=r.object_vel)
+
+
+def demo_pairs(task_id: str, robot: str, states: DemoStates) -> tuple[np.ndarray, np.ndarray]:
+    """(observation, action) pairs of a state-only demonstration, for BC and DAPG's demo term.
+
+    Frame t's observation is the env's own, with the simulator set to the frame's state; its
+    action is the one whose joint targets are the next frame's joint values (the ADROIT hand's
+    actuators are position servos, so that is the action that drives the hand along the demo).
+    Also returns the task's reset hand posture (for the curriculum's bridge)."""
+    from herd_core.env import make_env
+
+    env = make_env(task_id, robot, seed=0)
+    try:
+        obs = np.stack([env.reset(seed=0, options={"start": states.state(t)})[0]
+                        for t in range(states.length - 1)])
+        act = np.clip(env.action_for_targets(states.hand_qpos[1:]), -1.0, 1.0)
+    finally:
+        env.close()
+    return obs, act
+
+
+def _reset_hand_qpos(task_id: str, robot: str) -> np.ndarray:
+    from herd_core.env import make_env
+
+    env = make_env(task_id, robot, seed=0)
+    try:
+        env.reset(seed=0)
+        return env.hand_qpos()
+    finally:
+        env.close()
+
+
+def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
+                  stack: contextlib.ExitStack) -> ExpertResult:
+    import tempfile
+
+    src = Path(cfg.visual_demo)
+    if not src.exists():
+        raise FileNotFoundError(f"visual demonstration not found: {src}")
+    demos_sha = _tree_sha256(src)
+    run_dir: RunDir | None = None
+    checkpoint = None
+    if out_dir is not None and resume and (Path(out_dir) / "config.json").is_file():
+        run_dir = RunDir.open(out_dir)
+        _check_resume(run_dir, cfg, demos_sha)
+        stack.enter_context(run_dir.lock())
+        checkpoint = run_dir.load_checkpoint()
+        folder = run_dir.path
+    elif out_dir is not None:
+        run_dir = RunDir.create(out_dir, {"kind": KIND, **_resolved(cfg),
+                                          "demos_sha256": demos_sha})
+        stack.enter_context(run_dir.lock())
+        folder = run_dir.path
+    else:
+        folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="herd-visual-")))
+    retarget_path = _retargeted(cfg, folder)
+    task_id = f"{cfg.task}@{retarget_path.resolve()}"
+    states = demo_states(retarget_path)
+    demo_obs, demo_act = demo_pairs(task_id, cfg.robot, states)
+    curriculum = ReverseCurriculum(states, _reset_hand_qpos(task_id, cfg.robot),
+                                   stage_frames=cfg.curriculum_stage_frames,
+                                   bridge_stages=cfg.curriculum_bridge_stages)
+    return _run_loop(cfg, task_id, run_dir, checkpoint, demo_obs, demo_act, curriculum,
+                     progress, sampler_factory)

@@ -2,6 +2,8 @@
 
     herd expert --task door --demos door-v0_demos.pickle --out runs/door-expert
     herd expert --task door --out runs/door-expert --resume --iters 150   # continue / extend
+    herd expert --task ycb:006_mustard_bottle --visual-demo SEQ_DIR --reward sparse \
+        --out runs/mustard-expert
     herd eval --task door --robot sawyer --policy runs/door-expert/policy.npz --episodes 100
     herd transfer --task door --robot sawyer --method deps \
         --expert runs/door-expert/policy.npz --out runs/door-deps
@@ -41,7 +43,9 @@ def _int_tuple(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, help="door | hammer | relocate")
+    p.add_argument("--task", required=True,
+                   help="door | hammer | relocate (with --demos) or ycb:<object> (with "
+                   "--visual-demo), e.g. ycb:006_mustard_bottle")
     p.add_argument("--demos", type=Path,
                    help="demonstration pickle (Hand Manipulation Suite format: a list of dicts "
                    "with observations, actions, rewards, init_state_dict); required unless "
@@ -102,8 +106,14 @@ def _config(args: argparse.Namespace):
         for key in _RECORDED:
             saved.pop(key, None)
         return ExpertConfig.from_json(saved).replace(**overrides)
-    if args.demos is None:
-        raise CLIError("--demos PATH is required (the demonstration file to learn from)")
+    if overrides.get("visual_demo"):
+        visual = Path(overrides["visual_demo"])
+        if not visual.exists():
+            raise CLIError(f"visual demonstration not found: {visual}")
+        overrides["visual_demo"] = str(visual.resolve())
+    elif args.demos is None:
+        raise CLIError("--demos PATH (a glove demonstration file) or --visual-demo PATH (a "
+                       "DexYCB / DexMV sequence for a ycb:<object> task) is required")
     return ExpertConfig(task=args.task, **overrides)
 
 
@@ -126,9 +136,11 @@ class _Progress:
         self.bar.n = int(record["step"]) + 1
         succ = "-" if self.success is None else f"{self.success:.2f}"
         batch = record.get("batch_success_rate")
+        stage = record.get("curriculum_start")
         self.bar.set_postfix_str(
             f"{record['kind']} eval {succ} batch {'-' if batch is None else f'{batch:.2f}'} "
-            f"episodes {record['sim_episodes']}", refresh=False)
+            f"episodes {record['sim_episodes']}" + (f" start: {stage}" if stage else ""),
+            refresh=False)
         self.bar.refresh()
 
     def close(self) -> None:

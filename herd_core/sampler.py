@@ -154,6 +154,7 @@ class _Request:
     deterministic: bool
     reward: str
     horizon: int
+    starts: tuple | None = None   # per episode: a start-state dict (HerdEnv.reset) or None
 
 
 def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
@@ -174,7 +175,8 @@ def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
             seed = int(req.seeds[i])
             env.reset(seed=seed)
             env.set_alpha(req.alphas[i])
-            o, _ = env.reset(seed=seed)
+            start = req.starts[i] if req.starts is not None else None
+            o, _ = env.reset(seed=seed, options={"start": start} if start is not None else None)
             obs.append(o)
         rngs = [None if req.deterministic else np.random.default_rng(list(req.noise_seeds[i]))
                 for i in idx]
@@ -401,8 +403,12 @@ class Sampler:
     # -- sampling -----------------------------------------------------------------------------
     def sample(self, policy: GaussianMLPPolicy, alphas: np.ndarray, seeds: np.ndarray,
                deterministic: bool = False, reward: str = "sparse", *,
-               noise_seeds: np.ndarray | None = None, horizon: int = HORIZON) -> Batch:
+               noise_seeds: np.ndarray | None = None, horizon: int = HORIZON,
+               starts: Sequence[dict | None] | None = None) -> Batch:
         """N episodes, episode i on robot ``alphas[i]`` with reset seed ``seeds[i]``.
+
+        ``starts[i]``, when given and not None, is a demonstration state episode i starts from
+        (after the seeded scene reset; see ``HerdEnv.reset``'s ``start`` option).
 
         ``horizon`` < 200 stops episodes early (truncated, for tests); the env's own time
         limit is 200. Raises ValueError on bad inputs before anything is simulated.
@@ -411,7 +417,8 @@ class Sampler:
             raise RuntimeError("sampler is closed")
         if self._broken:
             raise SamplerError(f"sampler unusable after an earlier worker failure:\n{self._broken}")
-        req = self._request(policy, alphas, seeds, deterministic, reward, noise_seeds, horizon)
+        req = self._request(policy, alphas, seeds, deterministic, reward, noise_seeds, horizon,
+                            starts)
         n = req.alphas.shape[0]
         t0 = time.perf_counter()
         if n == 0:
@@ -422,7 +429,9 @@ class Sampler:
             chunks = [(a, b) for a, b in _split(n, self.workers) if b > a]
             subs = [_Request(policy=req.policy, alphas=req.alphas[a:b], seeds=req.seeds[a:b],
                              noise_seeds=req.noise_seeds[a:b], deterministic=req.deterministic,
-                             reward=req.reward, horizon=req.horizon) for a, b in chunks]
+                             reward=req.reward, horizon=req.horizon,
+                             starts=None if req.starts is None else req.starts[a:b])
+                    for a, b in chunks]
             try:
                 parts = self._run_ray(subs) if self._actors else self._run_processes(subs)
             except SamplerError:
@@ -439,7 +448,7 @@ class Sampler:
                      wall_time=time.perf_counter() - t0)
 
     def _request(self, policy, alphas, seeds, deterministic, reward, noise_seeds,
-                 horizon) -> _Request:
+                 horizon, starts=None) -> _Request:
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
         if not isinstance(policy, GaussianMLPPolicy):
@@ -466,9 +475,16 @@ class Sampler:
                 raise ValueError(f"noise_seeds must be ({a.shape[0]}, k) non-negative integers")
         if not 1 <= int(horizon) <= HORIZON:
             raise ValueError(f"horizon must be in 1..{HORIZON}, got {horizon}")
+        if starts is not None:
+            starts = tuple(starts)
+            if len(starts) != a.shape[0]:
+                raise ValueError(f"starts must have one entry (a state dict or None) per "
+                                 f"episode: {len(starts)} for {a.shape[0]} episodes")
+            if any(st is not None and not isinstance(st, dict) for st in starts):
+                raise ValueError("each entry of starts must be a state dict or None")
         return _Request(policy=policy.copy(), alphas=a, seeds=s.astype(np.int64),
                         noise_seeds=ns.astype(np.int64), deterministic=bool(deterministic),
-                        reward=reward, horizon=int(horizon))
+                        reward=reward, horizon=int(horizon), starts=starts)
 
     def _receive(self, k: int, timeout: float | None, what: str):
         conn, proc = self._conns[k], self._procs[k]

@@ -52,7 +52,8 @@ SERVO_GAINS = {
 
 def check_robot(robot: str) -> str:
     if robot not in ROBOTS:
-        raise ValueError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOTS)}")
+        raise ValueError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOTS)} "
+                         "(and adroit, the source hand alone, for environments)")
     return robot
 
 
@@ -121,7 +122,7 @@ def _mul(a, b):
     return a[0] + a[1] @ b[0], a[1] @ b[1]
 
 
-def _gym_gain_edits(spec: mujoco.MjSpec, task: Task) -> None:
+def gym_gain_edits(spec: mujoco.MjSpec, task: Task) -> None:
     """gymnasium-robotics edits actuator gains after loading; do the same, by name."""
     for name in task.actuators:
         act = spec.actuator(name)
@@ -160,8 +161,9 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     task = make_task(task_name)
     xml = adroit_asset_dir() / task.xml
     scene = mujoco.MjSpec.from_file(str(xml))
+    task.edit_scene(scene)
     hand = mujoco.MjSpec.from_file(str(xml))
-    _gym_gain_edits(hand, task)
+    gym_gain_edits(hand, task)
 
     # H: the forearm's world pose in the original scene, all joints at zero.
     ref = scene.compile()
@@ -172,7 +174,7 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
 
     # -- the robot arm ------------------------------------------------------------------------
     arm_spec, arm_info = targets.arm_spec(robot)
-    base_pos, base_yaw = placement.BASE_POSE[(task_name, robot)]
+    base_pos, base_yaw = placement.BASE_POSE[(task.scene_key, robot)]
     frame = scene.worldbody.add_frame(pos=base_pos, quat=_yaw_quat(base_yaw))
     targets.attach_unprefixed(frame, arm_spec.body(arm_info.root_body))
     gains = SERVO_GAINS[robot]
@@ -291,7 +293,7 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         scene.add_exclude(bodyname1=parent, bodyname2=fb)
 
     home_q = _polish_home(scene, arm_info.joint_names, h_pose,
-                          np.asarray(placement.HOME_QPOS[(task_name, robot)], float))
+                          np.asarray(placement.HOME_QPOS[(task.scene_key, robot)], float))
     meta = dict(
         arm=ArmLayout(joints=tuple(arm_info.joint_names), actuators=tuple(arm_info.actuator_names),
                       ranges=tuple(arm_info.joint_ranges), ee_body=arm_info.ee_body,

@@ -84,6 +84,15 @@ class Task(ABC):
     def act_dim(self) -> int:
         return len(self.hand_joints)
 
+    @property
+    def scene_key(self) -> str:
+        """Which robot placement (base pose, home posture) serves this task's scene."""
+        return self.name
+
+    def edit_scene(self, spec: mujoco.MjSpec) -> None:
+        """Change gym's scene before it is compiled (default: none; YCB swaps the object)."""
+        return None
+
     def bind(self, model: mujoco.MjModel) -> None:
         """Look up the ids this task reads; call once per compiled model."""
         self._jnt = lambda n: _id(model, mujoco.mjtObj.mjOBJ_JOINT, n)

@@ -1,0 +1,243 @@
+"""YCB grasp-and-move: pick up a YCB object and carry it to where a demonstration left it.
+
+The task of the paper's visual-demonstration experiments (§5.2): the scene is
+gymnasium-robotics' Relocate scene (same table, same hand, same arm ranges, so the robot
+placements of Relocate serve it), with the ball replaced by a YCB object:
+
+* a visual mesh for display (no collision, no mass) and convex collision pieces for physics
+  (the object's convex decomposition where the data has one, else MuJoCo's hull of the visual
+  mesh), the object's mass shared among the pieces by volume;
+* the object starts at the demonstration's first pose (position and orientation) and the
+  target is the demonstration's last object *position*; the orientation at the end is not
+  part of success (the demonstrations' final orientations are not repeatable by design: the
+  object is set down or held, however the human happened to turn it).
+
+Task names: ``ycb:<object>`` (object standing upright at the table centre, target 20 cm above
+it: for smoke tests and the explorer) or ``ycb:<object>@<retarget.npz>`` where the file is a
+:class:`herd_core.demos.retarget.RetargetResult` whose first and last object poses define the
+episode. The name is the whole task identity (a string, so run configs, worker processes and
+model caches carry it as they carry ``door``).
+
+Success: the object's origin within ``TARGET_TOLERANCE`` = 0.1 m of the target (Relocate's own
+threshold; the mustard bottle is 19 cm tall), with the Hand Manipulation Suite episode rule
+(more than 25 successful steps of 200). Sparse reward +10 / -0.1 as every task.
+
+Reset: the object's start position is jittered by up to ``START_JITTER`` = 1 cm in x and y (so
+that 100 evaluation episodes are 100 different episodes, not one); everything else is the
+demonstration's. Episodes may also start from a demonstration state (:meth:`YcbTask.set_object_state`,
+the reverse curriculum of :mod:`herd_core.curriculum`).
+
+Observation (39, Relocate's layout, so that a Relocate-sized policy fits): the 30 hand joints,
+palm - object, palm - target, object - target.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from herd_core.tasks.base import StepResult, Task, sparse_reward
+from herd_core.tasks.ycb_objects import YCB_OBJECTS, load_mesh, object_mesh, ycb_object
+
+TARGET_TOLERANCE = 0.1   # m, object origin to target
+START_JITTER = 0.01      # m, uniform in x and y
+PREFIX = "ycb:"
+OBJECT_JOINTS = ("OBJTx", "OBJTy", "OBJTz", "OBJRx", "OBJRy", "OBJRz")
+
+
+def is_ycb_task(name: str) -> bool:
+    return isinstance(name, str) and name.startswith(PREFIX)
+
+
+def parse_ycb_task(name: str) -> tuple[str, Path | None]:
+    """``ycb:<object>[@<retarget.npz>]`` → (object, demo file or None); clear errors otherwise."""
+    if not is_ycb_task(name):
+        raise ValueError(f"{name!r} is not a YCB task name (ycb:<object>[@<retarget.npz>])")
+    body = name[len(PREFIX):]
+    obj, _, demo = body.partition("@")
+    ycb_object(obj)  # unknown objects: ValueError listing the known ones
+    if not demo:
+        return obj, None
+    path = Path(demo)
+    if not path.is_file():
+        raise ValueError(f"task {name!r}: demonstration file {path} does not exist")
+    return obj, path
+
+
+def _euler_xyz(rot: np.ndarray) -> np.ndarray:
+    """Angles (a, b, c) with rot = Rx(a) Ry(b) Rz(c): the object's three hinges in order."""
+    b = np.arcsin(np.clip(rot[0, 2], -1.0, 1.0))
+    a = np.arctan2(-rot[1, 2], rot[2, 2])
+    c = np.arctan2(-rot[0, 1], rot[0, 0])
+    return np.array([a, b, c])
+
+
+def _quat_mat(q: np.ndarray) -> np.ndarray:
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(q, float))
+    return r.reshape(3, 3)
+
+
+class YcbTask(Task):
+    xml = "adroit_relocate.xml"
+    arm_joints = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz")
+    obs_dim = 39
+
+    def __init__(self, name: str) -> None:
+        self.object_name, self.demo_path = parse_ycb_task(name)
+        self.name = name
+        self.object = ycb_object(self.object_name)
+        if self.demo_path is not None:
+            with np.load(self.demo_path, allow_pickle=False) as f:
+                if "object_pose" not in f.files:
+                    raise ValueError(f"{self.demo_path}: not a retargeted demonstration "
+                                     "(no object_pose array)")
+                poses = np.asarray(f["object_pose"], float)
+                demo_obj = str(f["object_name"]) if "object_name" in f.files else None
+            if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) < 2 \
+                    or not np.isfinite(poses).all():
+                raise ValueError(f"{self.demo_path}: object_pose must be (T >= 2, 7) finite")
+            if demo_obj is not None and demo_obj != self.object_name:
+                raise ValueError(f"task {name!r}: the demonstration is of {demo_obj}, "
+                                 f"not {self.object_name}")
+            self.start_pos, self.start_quat = poses[0, :3].copy(), poses[0, 3:] / np.linalg.norm(poses[0, 3:])
+            self.target_pos = poses[-1, :3].copy()
+        else:
+            lowest = float(object_mesh(self.object_name).bounds[0, 2])
+            self.start_pos = np.array([0.0, 0.0, -lowest + 1e-3])
+            self.start_quat = np.array([1.0, 0.0, 0.0, 0.0])
+            self.target_pos = self.start_pos + np.array([0.0, 0.0, 0.2])
+
+    @property
+    def scene_key(self) -> str:
+        return "relocate"   # same scene: Relocate's robot placements and home postures serve
+
+    # -- the scene ---------------------------------------------------------------------------
+    def edit_scene(self, spec: mujoco.MjSpec) -> None:
+        """Replace Relocate's ball by the object (called on the gym scene before compiling)."""
+        body = spec.body("Object")
+        for geom in list(body.geoms):
+            spec.delete(geom)
+        body.pos = self.start_pos
+        body.quat = self.start_quat
+        visual = self._add_mesh(spec, f"{self.object_name}_visual", self.object.visual)
+        g = body.add_geom()
+        g.name, g.type, g.meshname = "ycb_visual", mujoco.mjtGeom.mjGEOM_MESH, visual
+        g.pos = self.object.visual_offset
+        g.contype, g.conaffinity, g.group, g.density = 0, 0, 1, 0.0
+        g.rgba = [0.95, 0.8, 0.1, 1.0]
+        pieces = self.object.collision or (self.object.visual,)
+        hulls = [load_mesh(self.object.path(p)).convex_hull for p in pieces]
+        volumes = np.array([h.volume for h in hulls])
+        self._set_inertia(body, hulls)
+        for k, (piece, vol) in enumerate(zip(pieces, volumes, strict=True)):
+            mesh = self._add_mesh(spec, f"{self.object_name}_collision_{k}", piece)
+            c = body.add_geom()
+            c.name, c.type, c.meshname = f"ycb_collision_{k}", mujoco.mjtGeom.mjGEOM_MESH, mesh
+            if not self.object.collision:
+                c.pos = self.object.visual_offset
+            c.condim, c.group = 4, 3
+            c.mass = self.object.mass * float(vol / volumes.sum())
+            c.rgba = [0.9, 0.7, 0.1, 0.0]
+
+    def _set_inertia(self, body: mujoco.MjsBody, hulls: list) -> None:
+        """The solid's mass properties, uniform density over the collision pieces.
+
+        Written explicitly: the scene's ``<inertial>`` of the ball would otherwise stay (the
+        compiler only infers inertia from geoms for bodies that have none)."""
+        density = self.object.mass / sum(h.volume for h in hulls)
+        masses = np.array([density * h.volume for h in hulls])
+        offset = np.array(self.object.visual_offset) if not self.object.collision else np.zeros(3)
+        coms = np.array([h.center_mass for h in hulls]) + offset
+        com = masses @ coms / masses.sum()
+        inertia = np.zeros((3, 3))
+        for h, m, c in zip(hulls, masses, coms, strict=True):
+            d = c - com
+            inertia += h.moment_inertia * (m / h.mass) + m * (d @ d * np.eye(3) - np.outer(d, d))
+        body.explicitinertial = True
+        body.mass = float(masses.sum())
+        body.ipos = com
+        body.iquat = [1.0, 0.0, 0.0, 0.0]
+        body.inertia = np.zeros(3)
+        body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2],
+                            inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+
+    def _add_mesh(self, spec: mujoco.MjSpec, name: str, relative: str) -> str:
+        mesh = spec.add_mesh()
+        mesh.name = name
+        mesh.scale = [1.0, 1.0, 1.0]   # the ADROIT assets default meshes to millimetres
+        mesh.file = str(self.object.path(relative).resolve())
+        return name
+
+    # -- binding and scene randomisation --------------------------------------------------------
+    def _bind(self, model: mujoco.MjModel) -> None:
+        self.obj_body = self._body("Object")
+        self.target_site = self._site("target")
+        jids = [self._jnt(j) for j in OBJECT_JOINTS]
+        self.obj_qadr = np.array([model.jnt_qposadr[j] for j in jids])
+        self.obj_dadr = np.array([model.jnt_dofadr[j] for j in jids])
+
+    def randomize(self, model, rng):
+        obj = self.start_pos.copy()
+        obj[:2] += rng.uniform(-START_JITTER, START_JITTER, size=2)
+        scene = {"obj_pos": obj, "obj_quat": self.start_quat.copy(),
+                 "target_pos": self.target_pos.copy()}
+        self.set_scene(model, scene)
+        return scene
+
+    def set_scene(self, model, scene):
+        model.body_pos[self.obj_body] = scene["obj_pos"]
+        model.body_quat[self.obj_body] = scene["obj_quat"]
+        model.site_pos[self.target_site] = scene["target_pos"]
+
+    def read_scene(self, model):
+        return {"obj_pos": model.body_pos[self.obj_body].copy(),
+                "obj_quat": model.body_quat[self.obj_body].copy(),
+                "target_pos": model.site_pos[self.target_site].copy()}
+
+    def set_object_state(self, model: mujoco.MjModel, data: mujoco.MjData, pose: np.ndarray,
+                         velocity: np.ndarray | None = None) -> None:
+        """Put the object at a world pose (pos + quat wxyz) and velocity (linear, angular;
+        world frame) by its six joints, relative to the body frame of the current scene."""
+        pose = np.asarray(pose, float)
+        p0, r0 = model.body_pos[self.obj_body], _quat_mat(model.body_quat[self.obj_body])
+        rel = r0.T @ _quat_mat(pose[3:] / np.linalg.norm(pose[3:]))
+        angles = _euler_xyz(rel)
+        data.qpos[self.obj_qadr[:3]] = r0.T @ (pose[:3] - p0)
+        data.qpos[self.obj_qadr[3:]] = angles
+        qvel = np.zeros(6)
+        if velocity is not None:
+            v = np.asarray(velocity, float)
+            qvel[:3] = r0.T @ v[:3]
+            # ω (world) = R0 (e_x ȧ + Rx(a) e_y ḃ + Rx(a)Ry(b) e_z ċ): solve for the rates.
+            a, b = angles[0], angles[1]
+            ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+            basis = np.array([[1.0, 0.0, sb], [0.0, ca, -sa * cb], [0.0, sa, ca * cb]])
+            qvel[3:] = np.linalg.lstsq(basis, r0.T @ v[3:], rcond=None)[0]
+        data.qvel[self.obj_dadr] = qvel
+
+    # -- observation and reward --------------------------------------------------------------------
+    def observe(self, model, data, hand_q):
+        obj = data.xpos[self.obj_body]
+        palm = data.site_xpos[self.grasp_site]
+        target = data.site_xpos[self.target_site]
+        return np.concatenate([hand_q, palm - obj, palm - target, obj - target])
+
+    def evaluate(self, model, data):
+        obj = data.xpos[self.obj_body]
+        palm = data.site_xpos[self.grasp_site]
+        target = data.site_xpos[self.target_site]
+        dist = float(np.linalg.norm(obj - target))
+        success = dist < TARGET_TOLERANCE
+        # Relocate's shaped reward, "lifted" measured from the start height of this object
+        dense = -0.1 * float(np.linalg.norm(palm - obj))
+        if obj[2] > model.body_pos[self.obj_body][2] + 0.02:
+            dense += 1.0 - 0.5 * float(np.linalg.norm(palm - target)) - 0.5 * dist
+        dense += 10.0 * (dist < 0.1) + 20.0 * (dist < 0.05)
+        return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
+
+
+__all__ = ["OBJECT_JOINTS", "START_JITTER", "TARGET_TOLERANCE", "YCB_OBJECTS", "YcbTask",
+           "is_ycb_task", "parse_ycb_task"]

@@ -1,0 +1,174 @@
+"""YCB grasp-and-move tasks: scene, object state, start states, success (needs the YCB meshes)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from herd_core.assets import shared_data_dir
+from herd_core.curriculum import DemoStates, ReverseCurriculum
+from herd_core.tasks import make_task
+from herd_core.tasks.ycb import TARGET_TOLERANCE, YCB_OBJECTS
+
+needs_data = pytest.mark.skipif(
+    shared_data_dir() is None,
+    reason="the YCB meshes are third-party reference data (../shared/data or HERD_DATA_DIR)")
+
+MUSTARD = "ycb:006_mustard_bottle"
+
+
+def _pose(pos, axis=(0.0, 0.0, 1.0), angle=0.0) -> np.ndarray:
+    q = np.zeros(4)
+    axis = np.asarray(axis, float)
+    mujoco.mju_axisAngle2Quat(q, axis / np.linalg.norm(axis), angle)
+    return np.concatenate([pos, q])
+
+
+def _hold(env) -> np.ndarray:
+    """The action whose joint targets are the hand's joint values now."""
+    return np.clip(env.action_for_targets(env.hand_qpos()), -1, 1)
+
+
+def test_bad_task_names():
+    with pytest.raises(ValueError, match="unknown YCB object"):
+        make_task("ycb:999_nothing")
+    with pytest.raises(ValueError, match="does not exist"):
+        make_task("ycb:006_mustard_bottle@/no/such/retarget.npz")
+    with pytest.raises(ValueError, match="valid tasks"):
+        make_task("ycb")
+
+
+def test_demo_file_of_another_object_is_refused(tmp_path):
+    path = tmp_path / "r.npz"
+    np.savez(path, object_pose=np.tile(_pose([0, 0, 0.1]), (3, 1)),
+             object_name=np.array("011_banana"))
+    with pytest.raises(ValueError, match="011_banana"):
+        make_task(f"{MUSTARD}@{path}")
+    np.savez(path, object_pose=np.full((3, 7), np.nan))
+    with pytest.raises(ValueError, match="finite"):
+        make_task(f"{MUSTARD}@{path}")
+
+
+@needs_data
+@pytest.mark.parametrize("robot", ["sawyer", "jaco"])
+def test_object_in_the_scene(robot):
+    from herd_core.env import make_env
+
+    env = make_env(MUSTARD, robot, seed=0)
+    m = env.model
+    body = m.body("Object").id
+    assert m.body_mass[body] == pytest.approx(YCB_OBJECTS["006_mustard_bottle"].mass)
+    geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body]
+    visual = [g for g in geoms if m.geom(g).name == "ycb_visual"]
+    collision = [g for g in geoms if m.geom(g).name.startswith("ycb_collision")]
+    assert len(visual) == 1 and len(collision) == 2
+    assert m.geom_contype[visual[0]] == 0 and m.geom_conaffinity[visual[0]] == 0
+    # metres, not the ADROIT assets' millimetre default: the bottle is about 19 cm tall
+    assert 0.09 < m.geom_size[visual[0]].max() < 0.2
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (39,)
+    start = info["scene"]["obj_pos"]
+    assert np.abs(start[:2] - env.task.start_pos[:2]).max() <= 0.01 + 1e-12
+    # at rest on the table, hand holding its reset posture: the bottle stands
+    hold = _hold(env)
+    for _ in range(100):
+        env.step(hold)
+    assert np.linalg.norm(env.data.xpos[body] - start) < 3e-3
+
+
+@needs_data
+def test_object_state_round_trip_and_success():
+    from herd_core.env import make_env
+
+    env = make_env(MUSTARD, "sawyer", seed=0)
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    body = m.body("Object").id
+    pose = _pose([0.05, -0.02, 0.2], axis=(1.0, 2.0, 0.5), angle=0.7)
+    vel = np.array([0.1, -0.2, 0.3, 1.0, -0.5, 0.25])
+    env.task.set_object_state(m, d, pose, vel)
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.xpos[body], pose[:3], atol=1e-12)
+    q = d.xquat[body] * np.sign(d.xquat[body][0] * pose[3])
+    np.testing.assert_allclose(q, pose[3:], atol=1e-9)
+    v6 = np.zeros(6)   # mj_objectVelocity: (angular, linear at the centre of mass), world axes
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, v6, 0)
+    at_com = vel[:3] + np.cross(vel[3:], d.xipos[body] - d.xpos[body])
+    np.testing.assert_allclose(v6[3:], at_com, atol=1e-9)
+    np.testing.assert_allclose(v6[:3], vel[3:], atol=1e-9)
+    # an object held at the target is a success step; away from it is not
+    target = env.task.target_pos
+    hand = env.hand_qpos()
+    obs, _ = env.reset(seed=0, options={"start": {"hand_qpos": hand, "object_pose": _pose(target)}})
+    np.testing.assert_allclose(obs[-3:], 0.0, atol=1e-9)
+    assert env.task.evaluate(m, d).success
+    away = target + np.array([0.0, 0.0, 1.5 * TARGET_TOLERANCE])
+    env.reset(seed=0, options={"start": {"hand_qpos": hand, "object_pose": _pose(away)}})
+    assert not env.task.evaluate(m, d).success
+
+
+@needs_data
+def test_start_states_are_checked():
+    from herd_core.env import make_env
+
+    env = make_env(MUSTARD, "sawyer", seed=0)
+    good = {"hand_qpos": np.zeros(30), "object_pose": _pose([0, 0, 0.1])}
+    with pytest.raises(ValueError, match="hand_qpos"):
+        env.reset(options={"start": {"object_pose": good["object_pose"]}})
+    with pytest.raises(ValueError, match="finite"):
+        env.reset(options={"start": {**good, "hand_qvel": np.full(30, np.nan)}})
+    with pytest.raises(ValueError, match="7 finite"):
+        env.reset(options={"start": {**good, "object_pose": np.zeros(3)}})
+    env.set_alpha(np.full(env.space.dim, 0.1))
+    with pytest.raises(ValueError, match="alpha = 0"):
+        env.reset(options={"start": good})
+    door = make_env("door", "sawyer", seed=0)
+    with pytest.raises(ValueError, match="no demonstration states"):
+        door.reset(options={"start": good})
+
+
+@needs_data
+def test_sampler_starts_are_deterministic():
+    from herd_core.policy import GaussianMLPPolicy
+    from herd_core.sampler import Sampler
+
+    policy = GaussianMLPPolicy.random(39, 30, seed=1)
+    starts = [{"hand_qpos": np.full(30, 0.05 * k), "object_pose": _pose([0.01 * k, 0, 0.09])}
+              for k in range(3)] + [None]
+    with Sampler(MUSTARD, "sawyer", workers=0, seed=0, envs_per_worker=2) as s:
+        alphas = np.zeros((4, s.alpha_dim))
+        a = s.sample(policy, alphas, np.arange(4), horizon=5, starts=starts)
+        b = s.sample(policy, alphas, np.arange(4), horizon=5, starts=starts[::-1][::-1])
+        for p, q in zip(a.paths, b.paths, strict=True):
+            np.testing.assert_array_equal(p.obs, q.obs)
+        # episode k starts where it was told: the first observation's hand joints
+        for k in range(3):
+            np.testing.assert_allclose(a.paths[k].obs[0, 6:30], 0.05 * k)
+        with pytest.raises(ValueError, match="one entry"):
+            s.sample(policy, alphas, np.arange(4), horizon=5, starts=starts[:2])
+
+
+def test_reverse_curriculum_stages():
+    t = 25
+    states = DemoStates(hand_qpos=np.arange(t)[:, None] * np.ones((t, 30)),
+                        hand_qvel=np.ones((t, 30)), object_pose=np.tile(_pose([0, 0, 0.1]), (t, 1)),
+                        object_vel=np.zeros((t, 6)))
+    c = ReverseCurriculum(states, reset_hand_qpos=np.full(30, -10.0), stage_frames=10,
+                          bridge_stages=1)
+    assert c.n_stages == 3 + 1 + 1
+    assert [c.window(k) for k in range(3)] == [(15, 24), (5, 14), (0, 4)]
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        lo, hi = c.window(k)
+        frames = {int(s["hand_qpos"][0]) for s in c.starts(k, rng, 200)}
+        assert frames == set(range(lo, hi + 1))
+    bridge = c.starts(3, rng, 2)[0]
+    assert bridge is not None
+    np.testing.assert_allclose(bridge["hand_qpos"], -5.0)    # halfway: frame 0 (0) to reset
+    assert not bridge["hand_qvel"].any()
+    assert c.starts(4, rng, 3) == [None, None, None] and c.is_final(4)
+    with pytest.raises(ValueError, match="stage"):
+        c.starts(5, rng, 1)
+    with pytest.raises(ValueError, match="shape"):
+        DemoStates(np.zeros((3, 30)), np.zeros((3, 29)), np.zeros((3, 7)), np.zeros((3, 6)))
