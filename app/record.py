@@ -88,7 +88,8 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
             human = source.hand_joints @ w[:3, :3].T + w[:3, 3]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    stem = stem or f"{kind}_{task}_{robot}"
+    # a YCB task name carries its demonstration file: name recordings by the object
+    stem = stem or f"{kind}_{task.split('@')[0].replace(':', '_')}_{robot}"
     env = herd_core.make_env(task, robot, seed=seed)
     loaded = None
     if kind == "replay":

@@ -16,8 +16,16 @@ policy only has to reach the states the previous stage already solved from. The 
 3. ``task``: the task's own reset, the real initial state. The curriculum ends here; training
    continues on it until the policy is good enough (the caller's stopping rule).
 
-Moving on is the caller's decision (``herd expert`` steps back when a stage's training batch
-succeeds at the configured rate). Everything here is pure and deterministic given the generator.
+Replay: a stage's batch also starts a fraction ``replay`` of its episodes from the stages already
+passed (uniformly over the demonstration frames after the current window; at the bridge and final
+stages, over the whole demonstration). Without it the policy forgets: while it explores a new,
+still unsolved window it gets no successes, hence no gradient but noise, and drifts away from
+what solved the later frames (measured: after ~50 iterations on an unsolved window, the frames
+just after it went from 60 % to 0 %). Only the current stage's episodes decide moving on.
+
+Moving on is the caller's decision (``herd expert`` steps back when the current stage's
+episodes of a training batch succeed at the configured rate). Everything here is pure and
+deterministic given the generator.
 """
 
 from __future__ import annotations
@@ -65,8 +73,11 @@ class ReverseCurriculum:
     reset_hand_qpos: np.ndarray   # the task's own initial hand posture (gym order)
     stage_frames: int = 10
     bridge_stages: int = 3
+    replay: float = 0.5
 
     def __post_init__(self) -> None:
+        if not 0 <= self.replay < 1:
+            raise ValueError(f"replay must lie in [0, 1), got {self.replay}")
         if self.stage_frames < 1:
             raise ValueError(f"stage_frames must be >= 1, got {self.stage_frames}")
         if self.bridge_stages < 0:
@@ -101,21 +112,30 @@ class ReverseCurriculum:
             return f"bridge {b}/{self.bridge_stages} (w = {b / (self.bridge_stages + 1):.2f})"
         return "task reset (the real initial state)"
 
-    def starts(self, stage: int, rng: np.random.Generator, n: int) -> list[dict | None]:
-        """Start states of ``n`` episodes of ``stage`` (None = the task's own reset)."""
+    def starts(self, stage: int, rng: np.random.Generator, n: int
+               ) -> tuple[list[dict | None], np.ndarray]:
+        """Start states of ``n`` episodes of ``stage`` (None = the task's own reset), and which
+        of them are the stage's own (the others replay passed stages; the first
+        ``n - round(replay·n)`` episodes are the stage's own)."""
         stage = self._check(stage)
+        n_replay = int(round(self.replay * n)) if stage > 0 else 0
+        own = n - n_replay
         if self.is_final(stage):
-            return [None] * n
-        if stage < self.demo_stages:
+            starts: list[dict | None] = [None] * own
+        elif stage < self.demo_stages:
             lo, hi = self.window(stage)
-            frames = rng.integers(lo, hi + 1, size=n)
-            return [self.states.state(int(f)) for f in frames]
-        w = (stage - self.demo_stages + 1) / (self.bridge_stages + 1)
-        first = self.states.state(0)
-        first["hand_qpos"] = (1 - w) * first["hand_qpos"] + w * self.reset_hand_qpos
-        first["hand_qvel"] = np.zeros_like(first["hand_qvel"])
-        first["object_vel"] = np.zeros(6)
-        return [{k: v.copy() for k, v in first.items()} for _ in range(n)]
+            starts = [self.states.state(int(f)) for f in rng.integers(lo, hi + 1, size=own)]
+        else:
+            w = (stage - self.demo_stages + 1) / (self.bridge_stages + 1)
+            first = self.states.state(0)
+            first["hand_qpos"] = (1 - w) * first["hand_qpos"] + w * self.reset_hand_qpos
+            first["hand_qvel"] = np.zeros_like(first["hand_qvel"])
+            first["object_vel"] = np.zeros(6)
+            starts = [{k: v.copy() for k, v in first.items()} for _ in range(own)]
+        passed_from = self.window(stage)[1] + 1 if stage < self.demo_stages else 0
+        frames = rng.integers(passed_from, self.states.length, size=n_replay)
+        starts += [self.states.state(int(f)) for f in frames]
+        return starts, np.arange(n) < own
 
     def _check(self, stage: int) -> int:
         if not 0 <= int(stage) < self.n_stages:

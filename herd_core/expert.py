@@ -128,7 +128,9 @@ class ExpertConfig(JsonConfig):
     # -- reverse curriculum (visual demonstrations; herd_core.curriculum) --
     curriculum_stage_frames: int = 10   # demo frames per stage
     curriculum_bridge_stages: int = 3   # demo's first hand pose -> the task's reset pose
-    curriculum_advance: float = 0.8     # training-batch success rate that moves a stage back
+    curriculum_advance: float = 0.8     # success rate of a training batch's episodes from the
+                                        # current stage that moves a stage back
+    curriculum_replay: float = 0.5      # share of a batch replaying the stages already passed
     # -- runtime --
     workers: int = 2
     envs_per_worker: int = 4
@@ -162,6 +164,7 @@ class ExpertConfig(JsonConfig):
         need(self.curriculum_stage_frames >= 1, "curriculum_stage_frames must be >= 1")
         need(self.curriculum_bridge_stages >= 0, "curriculum_bridge_stages must be >= 0")
         need(0 < self.curriculum_advance <= 1, "curriculum_advance must lie in (0, 1]")
+        need(0 <= self.curriculum_replay < 1, "curriculum_replay must lie in [0, 1)")
         need(self.reward in EXPERT_REWARDS,
              f"unknown reward {self.reward!r}; valid: {', '.join(EXPERT_REWARDS)}")
         need(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
@@ -241,6 +244,7 @@ class _ExpertLoop:
 
         self.cfg, self.sampler, self.run, self.progress = cfg, sampler, run, progress
         self.curriculum = curriculum
+        self.own = np.ones(0, dtype=bool)   # which episodes of the last batch are the stage's
         self.demo_obs, self.demo_act = demo_obs, demo_act
         self.alpha = np.zeros(sampler.alpha_dim)
         self.npg = NPGConfig(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, step_size=cfg.step_size)
@@ -302,8 +306,10 @@ class _ExpertLoop:
         seeds = self.rng.integers(0, _SEED_HIGH, size=n)
         reward = "dense" if self.cfg.reward == "dapg" else self.cfg.reward
         starts = None
+        self.own = np.ones(n, dtype=bool)
         if self.curriculum is not None and not from_task:
-            starts = self.curriculum.starts(int(self.s["curriculum_stage"]), self.rng, n)
+            starts, self.own = self.curriculum.starts(int(self.s["curriculum_stage"]),
+                                                      self.rng, n)
         batch = self.sampler.sample(self.policy, np.tile(self.alpha, (n, 1)), seeds,
                                     deterministic, reward, horizon=self.cfg.horizon,
                                     starts=starts)
@@ -351,6 +357,7 @@ class _ExpertLoop:
         assert self.policy is not None and self.baseline is not None
         k = int(s["k"])
         batch = self.simulate(cfg.batch_episodes, deterministic=False)
+        own_success = float(batch.successes[self.own].mean())
         t0 = time.perf_counter()
         obs, steps = batch.obs, batch.steps
         # V(s_t) for every row plus V(s_T) after each path's last action (GAE bootstrap of the
@@ -385,8 +392,9 @@ class _ExpertLoop:
         curriculum = {}
         if self.curriculum is not None:
             curriculum = {"curriculum_stage": stage,
-                          "curriculum_start": self.curriculum.describe(stage)}
-            if not trained_on_task and batch.success_rate >= cfg.curriculum_advance:
+                          "curriculum_start": self.curriculum.describe(stage),
+                          "stage_success_rate": own_success}
+            if not trained_on_task and own_success >= cfg.curriculum_advance:
                 s["curriculum_stage"] = stage + 1
         self.commit({"kind": "dapg", "k": k, "success_rate": rate, **curriculum,
                      "batch_success_rate": batch.success_rate,
@@ -447,6 +455,22 @@ def _check_resume(run: RunDir, cfg: ExpertConfig, demos_sha: str) -> None:
                          "started (sha256 differs); cannot resume")
 
 
+def _open_run(cfg: ExpertConfig, out_dir, resume: bool, demos_sha: str,
+              stack: contextlib.ExitStack, **recorded: Any) -> tuple[RunDir | None, Any]:
+    """The run folder (created, or reopened to resume, and locked) and its last checkpoint."""
+    if out_dir is None:
+        return None, None
+    if resume and (Path(out_dir) / "config.json").is_file():
+        run_dir = RunDir.open(out_dir)
+        _check_resume(run_dir, cfg, demos_sha)
+        stack.enter_context(run_dir.lock())
+        return run_dir, run_dir.load_checkpoint()
+    run_dir = RunDir.create(out_dir, {"kind": KIND, **_resolved(cfg), "demos_sha256": demos_sha,
+                                      **recorded})
+    stack.enter_context(run_dir.lock())
+    return run_dir, None
+
+
 def train_expert(config: ExpertConfig, out_dir: str | Path | None = None, *,
                  resume: bool = False, progress: Callable[[dict], None] | None = None,
                  sampler_factory: Callable[[ExpertConfig], Any] | None = None) -> ExpertResult:
@@ -468,19 +492,8 @@ def _train(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
     demos = load_demos(cfg.task, cfg.demos)
     demos_sha = _sha256(cfg.demos)
     demo_obs, demo_act = demo_arrays(demos)
-    run_dir: RunDir | None = None
-    checkpoint = None
-    if out_dir is not None and resume and (Path(out_dir) / "config.json").is_file():
-        run_dir = RunDir.open(out_dir)
-        _check_resume(run_dir, cfg, demos_sha)
-        stack.enter_context(run_dir.lock())
-        checkpoint = run_dir.load_checkpoint()
-    elif out_dir is not None:
-        run_dir = RunDir.create(out_dir, {"kind": KIND, **_resolved(cfg),
-                                          "demos_sha256": demos_sha,
-                                          "demo_count": len(demos),
-                                          "demo_pairs": int(demo_obs.shape[0])})
-        stack.enter_context(run_dir.lock())
+    run_dir, checkpoint = _open_run(cfg, out_dir, resume, demos_sha, stack,
+                                    demo_count=len(demos), demo_pairs=int(demo_obs.shape[0]))
 
     return _run_loop(cfg, cfg.task, run_dir, checkpoint, demo_obs, demo_act, None, progress,
                      sampler_factory)
@@ -578,28 +591,33 @@ def _retargeted(cfg: ExpertConfig, folder: Path) -> Path:
     return out
 
 
-def demo_states(retarget_path: str | Path) -> DemoStates:
+def demo_states(retarget_path: str | Path) -> tuple[DemoStates, np.ndarray]:
+    """The retargeted states and the joint targets that drive the hand along them."""
     from herd_core.demos.retarget import RetargetResult
 
     r = RetargetResult.load(retarget_path)
     return DemoStates(hand_qpos=r.hand_qpos, hand_qvel=r.hand_qvel, object_pose=r.object_pose,
-                      object_vel=r.object_vel)
+                      object_vel=r.object_vel), r.hand_qpos_without_penalty
 
 
-def demo_pairs(task_id: str, robot: str, states: DemoStates) -> tuple[np.ndarray, np.ndarray]:
+def demo_pairs(task_id: str, robot: str, states: DemoStates, targets: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
     """(observation, action) pairs of a state-only demonstration, for BC and DAPG's demo term.
 
-    Frame t's observation is the env's own, with the simulator set to the frame's state; its
-    action is the one whose joint targets are the next frame's joint values (the ADROIT hand's
-    actuators are position servos, so that is the action that drives the hand along the demo).
-    Also returns the task's reset hand posture (for the curriculum's bridge)."""
+    Frame t's observation is the env's own, with the simulator set to the frame's state. Its
+    action is the one whose joint targets are ``targets[t + 1]``: the ADROIT hand's actuators
+    are position servos, so a target is where the joint is driven. The targets are the IK
+    solution *without* the penetration penalty, where the human's fingers are: inside the
+    object while it is grasped. A servo holding a finger on the object's surface exerts no
+    force, so targets on the surface (the penalised states themselves) cannot hold anything;
+    targets inside it squeeze, as the human's grasp did."""
     from herd_core.env import make_env
 
     env = make_env(task_id, robot, seed=0)
     try:
         obs = np.stack([env.reset(seed=0, options={"start": states.state(t)})[0]
                         for t in range(states.length - 1)])
-        act = np.clip(env.action_for_targets(states.hand_qpos[1:]), -1.0, 1.0)
+        act = np.clip(env.action_for_targets(targets[1:]), -1.0, 1.0)
     finally:
         env.close()
     return obs, act
@@ -624,27 +642,18 @@ def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
     if not src.exists():
         raise FileNotFoundError(f"visual demonstration not found: {src}")
     demos_sha = _tree_sha256(src)
-    run_dir: RunDir | None = None
-    checkpoint = None
-    if out_dir is not None and resume and (Path(out_dir) / "config.json").is_file():
-        run_dir = RunDir.open(out_dir)
-        _check_resume(run_dir, cfg, demos_sha)
-        stack.enter_context(run_dir.lock())
-        checkpoint = run_dir.load_checkpoint()
-        folder = run_dir.path
-    elif out_dir is not None:
-        run_dir = RunDir.create(out_dir, {"kind": KIND, **_resolved(cfg),
-                                          "demos_sha256": demos_sha})
-        stack.enter_context(run_dir.lock())
+    run_dir, checkpoint = _open_run(cfg, out_dir, resume, demos_sha, stack)
+    if run_dir is not None:
         folder = run_dir.path
     else:
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="herd-visual-")))
     retarget_path = _retargeted(cfg, folder)
     task_id = f"{cfg.task}@{retarget_path.resolve()}"
-    states = demo_states(retarget_path)
-    demo_obs, demo_act = demo_pairs(task_id, cfg.robot, states)
+    states, targets = demo_states(retarget_path)
+    demo_obs, demo_act = demo_pairs(task_id, cfg.robot, states, targets)
     curriculum = ReverseCurriculum(states, _reset_hand_qpos(task_id, cfg.robot),
                                    stage_frames=cfg.curriculum_stage_frames,
-                                   bridge_stages=cfg.curriculum_bridge_stages)
+                                   bridge_stages=cfg.curriculum_bridge_stages,
+                                   replay=cfg.curriculum_replay)
     return _run_loop(cfg, task_id, run_dir, checkpoint, demo_obs, demo_act, curriculum,
                      progress, sampler_factory)

@@ -74,7 +74,7 @@ def test_cli_errors(tmp_path, door_demos, capsys) -> None:
     assert cli_main(base + ["--task", "door", "--demos", str(tmp_path / "nope.pickle")]) == 2
     assert "demonstration file not found" in capsys.readouterr().err
     assert cli_main(base + ["--task", "door"]) == 2
-    assert "--demos PATH is required" in capsys.readouterr().err
+    assert "--demos PATH (a glove demonstration file) or --visual-demo PATH" in capsys.readouterr().err
     # door demonstrations offered for hammer: sizes do not match
     assert cli_main(base + ["--task", "hammer", "--demos", str(door_demos)]) == 2
     err = capsys.readouterr().err

@@ -536,3 +536,28 @@ def test_record_writes_a_policy_replay(tmp_path: Path) -> None:
     GaussianMLPPolicy.random(46, 26, seed=0).save(policy)  # a hammer-sized policy
     with pytest.raises(ValueError, match="observations of size 46"):
         record("door", "sawyer", tmp_path, kind="replay", policy=policy)
+
+
+def test_record_writes_a_retargeted_demonstration(tmp_path: Path) -> None:
+    from herd_core.assets import shared_data_dir
+
+    if shared_data_dir() is None:
+        pytest.skip("the YCB meshes are third-party reference data (../shared/data)")
+    from app.record import record
+    from herd_core.demos.retarget import RetargetResult
+
+    frames = 6
+    pose = np.tile([-0.1, 0.1, 0.0849, 1.0, 0.0, 0.0, 0.0], (frames, 1))
+    zeros = np.zeros(frames)
+    demo = RetargetResult(
+        hand_qpos=np.zeros((frames, 30)), hand_qvel=np.zeros((frames, 30)), object_pose=pose,
+        object_vel=np.zeros((frames, 6)), world_from_frame=np.eye(4), keypoint_error_mm=zeros,
+        penetration_cm3=zeros, penetration_cm3_without_penalty=zeros,
+        keypoint_error_mm_without_penalty=zeros, hand_qpos_without_penalty=np.zeros((frames, 30)),
+        object_name="006_mustard_bottle", fps=30.0).save(tmp_path / "r.npz")
+    rec = record(f"ycb:006_mustard_bottle@{demo}", "adroit", tmp_path, kind="demo", demo=demo,
+                 every=2, max_faces=300, html=False)
+    assert rec.frames == 3 and rec.viser_path.stat().st_size > 10_000
+    assert rec.duration == pytest.approx(3 * 2 / 30.0)
+    with pytest.raises(ValueError, match="needs a retargeted"):
+        record("door", "sawyer", tmp_path, kind="demo")

@@ -154,6 +154,7 @@ def _result(length: int = 4) -> RetargetResult:
         keypoint_error_mm=rng.uniform(0, 10, length), penetration_cm3=rng.uniform(0, 1, length),
         penetration_cm3_without_penalty=rng.uniform(0, 9, length),
         keypoint_error_mm_without_penalty=rng.uniform(0, 9, length),
+        hand_qpos_without_penalty=rng.standard_normal((length, 30)),
         object_name="006_mustard_bottle", fps=30.0)
 
 

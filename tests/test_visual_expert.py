@@ -32,7 +32,8 @@ def _synthetic_demo(path, obj="006_mustard_bottle", frames=12):
                    object_vel=np.zeros((frames, 6)), world_from_frame=np.eye(4),
                    keypoint_error_mm=zeros, penetration_cm3=zeros,
                    penetration_cm3_without_penalty=zeros,
-                   keypoint_error_mm_without_penalty=zeros, object_name=obj,
+                   keypoint_error_mm_without_penalty=zeros, hand_qpos_without_penalty=q,
+                   object_name=obj,
                    fps=30.0).save(path)
     return path
 

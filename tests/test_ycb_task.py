@@ -155,20 +155,50 @@ def test_reverse_curriculum_stages():
                         hand_qvel=np.ones((t, 30)), object_pose=np.tile(_pose([0, 0, 0.1]), (t, 1)),
                         object_vel=np.zeros((t, 6)))
     c = ReverseCurriculum(states, reset_hand_qpos=np.full(30, -10.0), stage_frames=10,
-                          bridge_stages=1)
+                          bridge_stages=1, replay=0.25)
     assert c.n_stages == 3 + 1 + 1
     assert [c.window(k) for k in range(3)] == [(15, 24), (5, 14), (0, 4)]
     rng = np.random.default_rng(0)
+
+    def frames(starts):
+        return {int(s["hand_qpos"][0]) for s in starts}
+
     for k in range(3):
         lo, hi = c.window(k)
-        frames = {int(s["hand_qpos"][0]) for s in c.starts(k, rng, 200)}
-        assert frames == set(range(lo, hi + 1))
-    bridge = c.starts(3, rng, 2)[0]
-    assert bridge is not None
-    np.testing.assert_allclose(bridge["hand_qpos"], -5.0)    # halfway: frame 0 (0) to reset
-    assert not bridge["hand_qvel"].any()
-    assert c.starts(4, rng, 3) == [None, None, None] and c.is_final(4)
+        starts, own = c.starts(k, rng, 400)
+        mine = [s for s, o in zip(starts, own, strict=True) if o]
+        replayed = [s for s, o in zip(starts, own, strict=True) if not o]
+        assert frames(mine) == set(range(lo, hi + 1))
+        # a quarter replays the frames already passed (none at the first stage)
+        assert len(replayed) == (0 if k == 0 else 100)
+        assert frames(replayed) == set(range(hi + 1, t))
+    bridge, own = c.starts(3, rng, 4)
+    assert own.tolist() == [True, True, True, False] and bridge[0] is not None
+    np.testing.assert_allclose(bridge[0]["hand_qpos"], -5.0)    # halfway: frame 0 to reset
+    assert not bridge[0]["hand_qvel"].any()
+    final, own = c.starts(4, rng, 4)
+    assert final[:3] == [None, None, None] and final[3] is not None and c.is_final(4)
     with pytest.raises(ValueError, match="stage"):
         c.starts(5, rng, 1)
+    with pytest.raises(ValueError, match="replay"):
+        ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), replay=1.0)
     with pytest.raises(ValueError, match="shape"):
         DemoStates(np.zeros((3, 30)), np.zeros((3, 29)), np.zeros((3, 7)), np.zeros((3, 6)))
+
+
+@needs_data
+def test_alpha0_of_each_assembly_is_the_hand_alone():
+    """Same scene randomisation and observation on the hand alone and at α = 0 of both
+    assemblies, and the same episode start from a demonstration state."""
+    from herd_core.env import make_env
+
+    hand = make_env(MUSTARD, "adroit", seed=0)
+    start = {"hand_qpos": np.linspace(-0.1, 0.2, 30), "object_pose": _pose([0.02, 0.05, 0.09])}
+    for robot in ("sawyer", "jaco"):
+        env = make_env(MUSTARD, robot, seed=0)
+        for options in (None, {"start": start}):
+            a, info_a = hand.reset(seed=4, options=options)
+            b, info_b = env.reset(seed=4, options=options)
+            for key in info_a["scene"]:
+                np.testing.assert_array_equal(info_a["scene"][key], info_b["scene"][key])
+            np.testing.assert_allclose(a, b, atol=1e-9)

@@ -204,7 +204,7 @@ _ARRAYS: dict[str, tuple[str, ...]] = {
     "hand_qpos": ("T", "30"), "hand_qvel": ("T", "30"), "object_pose": ("T", "7"),
     "object_vel": ("T", "6"), "world_from_frame": ("4", "4"), "keypoint_error_mm": ("T",),
     "penetration_cm3": ("T",), "penetration_cm3_without_penalty": ("T",),
-    "keypoint_error_mm_without_penalty": ("T",),
+    "keypoint_error_mm_without_penalty": ("T",), "hand_qpos_without_penalty": ("T", "30"),
 }
 
 
@@ -221,6 +221,8 @@ class RetargetResult:
     penetration_cm3: np.ndarray    # (T,) hand-object penetration volume of the solution
     penetration_cm3_without_penalty: np.ndarray  # (T,) the same IK with penetration_weight 0
     keypoint_error_mm_without_penalty: np.ndarray  # (T,) its keypoint error
+    hand_qpos_without_penalty: np.ndarray  # (T, 30) its joints: where the human's fingers are,
+    # inside the object while grasping; the position targets that squeeze (herd_core.expert)
     object_name: str
     fps: float
     joint_names: tuple[str, ...] = JOINT_NAMES
@@ -945,6 +947,7 @@ def retarget(demo: VisualDemo, config: RetargetConfig = RetargetConfig(),
         penetration_cm3=solved.penetration_cm3,
         keypoint_error_mm_without_penalty=solved.free_error_mm,
         penetration_cm3_without_penalty=solved.free_penetration_cm3,
+        hand_qpos_without_penalty=solved.free_qpos,
         object_name=str(demo.object_name), fps=fps)
 
 
@@ -955,6 +958,7 @@ class _Tracked:
     penetration_cm3: np.ndarray
     free_error_mm: np.ndarray
     free_penetration_cm3: np.ndarray
+    free_qpos: np.ndarray
 
 
 class _Stages:
@@ -1032,7 +1036,7 @@ def _track(hand: AdroitHand, obj: ConvexObject, targets: np.ndarray, poses: np.n
         return error, 1e6 * pen(poses[t])
 
     q_free = q_pen = fit_posture(hand, targets[0], replace(config, penetration_weight=0.0))
-    out: dict[str, list[Any]] = {k: [] for k in ("q", "e", "p", "fe", "fp")}
+    out: dict[str, list[Any]] = {k: [] for k in ("q", "e", "p", "fe", "fp", "fq")}
     for t in range(len(targets)):
         first = t == 0
         scale = 4 if first else 1
@@ -1060,13 +1064,13 @@ def _track(hand: AdroitHand, obj: ConvexObject, targets: np.ndarray, poses: np.n
             error, penetration = measure(q_pen, t)
         else:
             q_pen, error, penetration = q_free, free_error, free_pen
-        for key, value in zip(out, (q_pen.copy(), error, penetration, free_error, free_pen),
-                              strict=True):
+        for key, value in zip(out, (q_pen.copy(), error, penetration, free_error, free_pen,
+                                    q_free.copy()), strict=True):
             out[key].append(value)
         if progress is not None:
             progress("ik", t, len(targets))
     return _Tracked(np.array(out["q"]), np.array(out["e"]), np.array(out["p"]),
-                    np.array(out["fe"]), np.array(out["fp"]))
+                    np.array(out["fe"]), np.array(out["fp"]), np.array(out["fq"]))
 
 
 def _check_contact(targets: np.ndarray, poses: np.ndarray, obj: ConvexObject,

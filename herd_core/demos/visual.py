@@ -170,13 +170,7 @@ class VisualDemo:
     def transformed(self, world_from_frame: np.ndarray, frame: str) -> VisualDemo:
         """The same demo expressed in another frame: ``world_from_frame`` maps this demo's
         frame into it (applied to every joint and left-multiplied onto every object pose)."""
-        transform = np.asarray(world_from_frame, dtype=np.float64)
-        if transform.shape != (4, 4):
-            raise ValueError(f"world_from_frame has shape {transform.shape}, expected (4, 4)")
-        problem = _rigid_problem(transform)
-        if problem:
-            raise ValueError(f"world_from_frame is not a rigid transform: {problem}")
-        transform = _orthonormalised(transform)
+        transform = _proper_transform(world_from_frame, "world_from_frame")
         rotation, translation = transform[:3, :3], transform[:3, 3]
         return dataclasses.replace(
             self, hand_joints=self.hand_joints @ rotation.T + translation,

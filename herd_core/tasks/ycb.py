@@ -38,7 +38,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from herd_core.tasks.base import StepResult, Task, sparse_reward
+from herd_core.tasks.base import StepResult, sparse_reward
+from herd_core.tasks.relocate import RelocateTask
 from herd_core.tasks.ycb_objects import YCB_OBJECTS, load_mesh, object_mesh, ycb_object
 
 TARGET_TOLERANCE = 0.1   # m, object origin to target
@@ -80,10 +81,8 @@ def _quat_mat(q: np.ndarray) -> np.ndarray:
     return r.reshape(3, 3)
 
 
-class YcbTask(Task):
-    xml = "adroit_relocate.xml"
-    arm_joints = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz")
-    obs_dim = 39
+class YcbTask(RelocateTask):
+    """Relocate's scene, observation and arm; the object, its start, target and success differ."""
 
     def __init__(self, name: str) -> None:
         self.object_name, self.demo_path = parse_ycb_task(name)
@@ -173,8 +172,7 @@ class YcbTask(Task):
 
     # -- binding and scene randomisation --------------------------------------------------------
     def _bind(self, model: mujoco.MjModel) -> None:
-        self.obj_body = self._body("Object")
-        self.target_site = self._site("target")
+        super()._bind(model)
         jids = [self._jnt(j) for j in OBJECT_JOINTS]
         self.obj_qadr = np.array([model.jnt_qposadr[j] for j in jids])
         self.obj_dadr = np.array([model.jnt_dofadr[j] for j in jids])
@@ -218,13 +216,7 @@ class YcbTask(Task):
             qvel[3:] = np.linalg.lstsq(basis, r0.T @ v[3:], rcond=None)[0]
         data.qvel[self.obj_dadr] = qvel
 
-    # -- observation and reward --------------------------------------------------------------------
-    def observe(self, model, data, hand_q):
-        obj = data.xpos[self.obj_body]
-        palm = data.site_xpos[self.grasp_site]
-        target = data.site_xpos[self.target_site]
-        return np.concatenate([hand_q, palm - obj, palm - target, obj - target])
-
+    # -- reward ------------------------------------------------------------------------------------------
     def evaluate(self, model, data):
         obj = data.xpos[self.obj_body]
         palm = data.site_xpos[self.grasp_site]
