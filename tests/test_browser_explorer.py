@@ -123,8 +123,17 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
         _save_small_png(shot, SCREENSHOT)
 
     # A button click starts a background job and its result shows in the page.
-    page.get_by_role("tab", name="DEPS").click(force=True)
-    page.get_by_role("button", name="Estimate Jacobian").click(force=True)
+    # A forced click lands even while SwiftShader is still busy with frames, and may then be
+    # lost by the page: click the tab again until its panel shows.
+    jacobian = page.get_by_role("button", name="Estimate Jacobian")
+    for _ in range(6):
+        page.get_by_role("tab", name="DEPS").click(force=True)
+        try:
+            jacobian.wait_for(state="visible", timeout=20_000)
+            break
+        except sync_api.TimeoutError:
+            continue
+    jacobian.click(force=True)
     page.wait_for_function("() => document.body.innerText.includes("
                            "'angle to the straight line')", polling=250, timeout=120_000)
     assert ex.wait_for_jobs()
