@@ -234,16 +234,6 @@ DEXYCB_BAD: dict[str, tuple[Callable[[Path], None], str]] = {
 }
 
 
-@pytest.mark.parametrize("case", list(DEXYCB_BAD))
-def test_dexycb_bad_input(tmp_path: Path, case: str) -> None:
-    root = tmp_path / "seq"
-    _write_dexycb(root)
-    breaker, message = DEXYCB_BAD[case]
-    breaker(root)
-    with pytest.raises(ValueError, match=message):
-        load_visual_demo(root)
-
-
 def test_dexycb_other_objects_are_not_read(tmp_path: Path) -> None:
     root = tmp_path / "seq"
     _write_dexycb(root)
@@ -376,11 +366,15 @@ DEXMV_BAD: dict[str, tuple[Callable[[Path], None], str]] = {
 }
 
 
-@pytest.mark.parametrize("case", list(DEXMV_BAD))
-def test_dexmv_bad_input(tmp_path: Path, case: str) -> None:
+BAD_INPUT = [("dexycb", case) for case in DEXYCB_BAD] + [("dexmv", case) for case in DEXMV_BAD]
+
+
+@pytest.mark.parametrize(("layout", "case"), BAD_INPUT)
+def test_bad_input(tmp_path: Path, layout: str, case: str) -> None:
+    """A valid sequence of either layout, broken one way: a ValueError naming what is wrong."""
     root = tmp_path / "seq"
-    _write_dexmv(root)
-    breaker, message = DEXMV_BAD[case]
+    (_write_dexycb if layout == "dexycb" else _write_dexmv)(root)
+    breaker, message = (DEXYCB_BAD if layout == "dexycb" else DEXMV_BAD)[case]
     breaker(root)
     with pytest.raises(ValueError, match=message):
         load_visual_demo(root)

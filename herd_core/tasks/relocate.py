@@ -46,11 +46,14 @@ class RelocateTask(Task):
         target = data.site_xpos[self.target_site]
         return np.concatenate([hand_q, palm - obj, palm - target, obj - target])
 
-    def evaluate(self, model, data):
+    def positions(self, data) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Object, palm, target positions and the object's distance to the target."""
         obj = data.xpos[self.obj_body]
-        palm = data.site_xpos[self.grasp_site]
         target = data.site_xpos[self.target_site]
-        dist = float(np.linalg.norm(obj - target))
+        return obj, data.site_xpos[self.grasp_site], target, float(np.linalg.norm(obj - target))
+
+    def evaluate(self, model, data):
+        obj, palm, target, dist = self.positions(data)
         success = dist < TARGET_TOLERANCE
         dense = 0.1 * float(np.linalg.norm(palm - obj))
         if obj[2] > 0.04:

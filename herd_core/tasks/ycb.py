@@ -218,10 +218,7 @@ class YcbTask(RelocateTask):
 
     # -- reward ------------------------------------------------------------------------------------------
     def evaluate(self, model, data):
-        obj = data.xpos[self.obj_body]
-        palm = data.site_xpos[self.grasp_site]
-        target = data.site_xpos[self.target_site]
-        dist = float(np.linalg.norm(obj - target))
+        obj, palm, target, dist = self.positions(data)
         success = dist < TARGET_TOLERANCE
         # Relocate's shaped reward, "lifted" measured from the start height of this object
         dense = -0.1 * float(np.linalg.norm(palm - obj))
