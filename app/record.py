@@ -75,16 +75,17 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
             raise ValueError("a demo recording needs a retargeted demonstration (.npz)")
         from herd_core.demos.retarget import RetargetResult
 
-        retargeted = RetargetResult.load(demo)
-        states = retargeted
+        states = RetargetResult.load(demo)
+        if "@" not in task:   # the scene is the one the demonstration was retargeted into
+            task = f"ycb:{states.object_name}@{demo}"
         if visual_demo is not None:
             from herd_core.demos.visual import load_visual_demo
 
             source = load_visual_demo(visual_demo)
-            if source.length != retargeted.length:
+            if source.length != states.length:
                 raise ValueError(f"{visual_demo} has {source.length} frames, the retargeted "
-                                 f"demonstration {retargeted.length}")
-            w = retargeted.world_from_frame
+                                 f"demonstration {states.length}")
+            w = states.world_from_frame
             human = source.hand_joints @ w[:3, :3].T + w[:3, 3]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -169,7 +170,7 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
         if html:
             html_path = out / f"{stem}.html"
             html_path.write_text(sers[1].as_html(), encoding="utf-8")
-        duration = (frames - 1) / fps + hold if kind == "sweep" else n * dt  # type: ignore[possibly-undefined]
+        duration = (frames - 1) / fps + hold if kind == "sweep" else n * dt
         return Recording(viser_path, html_path, n, float(duration))
     finally:
         server.stop()

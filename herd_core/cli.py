@@ -216,9 +216,11 @@ def parse_alpha(text: str, dim: int):
                            f"got {text!r}") from None
         alpha = np.full(dim, a)
     alpha = np.asarray(alpha, dtype=np.float64).reshape(-1)
-    if alpha.shape != (dim,) or not np.isfinite(alpha).all() or (alpha < 0).any() \
-            or (alpha > 1).any():
+    if alpha.shape != (dim,):
         raise CLIError(f"alpha must be {dim} numbers in [0, 1], got shape {alpha.shape}")
+    if not np.isfinite(alpha).all() or (alpha < 0).any() or (alpha > 1).any():
+        bad = int(np.flatnonzero(~(np.isfinite(alpha) & (alpha >= 0) & (alpha <= 1)))[0])
+        raise CLIError(f"alpha must be {dim} numbers in [0, 1]; entry {bad} is {alpha[bad]}")
     return alpha
 
 

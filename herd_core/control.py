@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from herd_core.kinematics import intrinsic_xyz_angles
+
 GRASP_ACTUATORS = tuple(f"A_{f}J{k}" for f in ("FF", "MF", "RF", "LF") for k in (2, 1, 0))
 
 _SLIDES = {"ARTx": 0, "ARTy": 1, "ARTz": 2}
@@ -76,13 +78,9 @@ class AdroitArmKinematics:
         hinge = [_HINGES[j] for j in self.joints if j in _HINGES]
         angles = np.zeros(3)
         if hinge == [0, 1, 2]:
-            # intrinsic x-y-z: r = Rx(a) Ry(b) Rz(c)
-            angles[1] = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
-            angles[0] = np.arctan2(-r[1, 2], r[2, 2])
-            angles[2] = np.arctan2(-r[0, 1], r[0, 0])
-        elif hinge == [0, 1]:
-            angles[1] = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
-            angles[0] = np.arctan2(-r[1, 2], r[2, 2])
+            angles = intrinsic_xyz_angles(r)
+        elif hinge == [0, 1]:   # a and b of r = Rx(a) Ry(b) Rz(c) do not depend on c
+            angles[:2] = intrinsic_xyz_angles(r)[:2]
         elif hinge:
             raise ValueError(f"unsupported ADROIT hinge set {hinge}")
         out = []

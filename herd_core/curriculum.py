@@ -45,9 +45,9 @@ class DemoStates:
     object_vel: np.ndarray   # (T, 6) linear, angular
 
     def __post_init__(self) -> None:
-        t = self.hand_qpos.shape[0]
-        shapes = {"hand_qpos": (t, self.hand_qpos.shape[1] if self.hand_qpos.ndim == 2 else -1),
-                  "hand_qvel": self.hand_qpos.shape, "object_pose": (t, 7), "object_vel": (t, 6)}
+        t, n = self.hand_qpos.shape if self.hand_qpos.ndim == 2 else (0, 0)
+        shapes = {"hand_qpos": (t, n), "hand_qvel": (t, n), "object_pose": (t, 7),
+                  "object_vel": (t, 6)}
         for name, shape in shapes.items():
             value = getattr(self, name)
             if value.shape != shape or not np.isfinite(value).all():

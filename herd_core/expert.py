@@ -65,6 +65,7 @@ from herd_core.policy import GaussianMLPPolicy
 from herd_core.rl.gae import batch_targets
 from herd_core.runs import RunDir, atomic_save_policy, rng_from_state, rng_state
 from herd_core.sampler import HORIZON, REWARDS, Batch
+from herd_core.tasks.ycb import is_ycb_task, parse_ycb_task
 
 KIND = "herd-expert-v1"
 RUNTIME_FIELDS = ("iters", "stop_success", "workers", "envs_per_worker")
@@ -79,7 +80,7 @@ def _palm_object_distance(task: str, obs: np.ndarray) -> np.ndarray:
         return np.linalg.norm(obs[:, 35:38], axis=1)
     if task == "hammer":
         return np.linalg.norm(obs[:, 33:36] - obs[:, 36:39], axis=1)
-    if task == "relocate" or task.startswith("ycb:"):
+    if task == "relocate" or is_ycb_task(task):
         return np.linalg.norm(obs[:, 30:33], axis=1)
     raise ValueError(f"no DAPG reward for task {task!r}")
 
@@ -143,12 +144,11 @@ class ExpertConfig(JsonConfig):
     def validate(self) -> None:
         """ValueError for any setting the run cannot use (before anything is simulated)."""
         from herd_core import ROBOTS, TASKS
+        from herd_core.assembly.build import SOURCE_ROBOT
 
         def need(ok: bool, message: str) -> None:
             if not ok:
                 raise ValueError(message)
-
-        from herd_core.tasks.ycb import is_ycb_task, parse_ycb_task
 
         if self.visual_demo:
             need(is_ycb_task(self.task) and "@" not in self.task,
@@ -159,7 +159,7 @@ class ExpertConfig(JsonConfig):
             need(self.task in TASKS, f"unknown task {self.task!r}; valid: {', '.join(TASKS)}"
                  + (" (a ycb: task learns from --visual-demo)" if is_ycb_task(self.task) else ""))
             need(bool(self.demos), "demos: a demonstration file is required")
-        need(self.robot in (*ROBOTS, "adroit"),
+        need(self.robot in (*ROBOTS, SOURCE_ROBOT),
              f"unknown robot {self.robot!r}; valid: {', '.join(ROBOTS)}, adroit (the hand alone)")
         need(self.curriculum_stage_frames >= 1, "curriculum_stage_frames must be >= 1")
         need(self.curriculum_bridge_stages >= 0, "curriculum_bridge_stages must be >= 0")
@@ -244,7 +244,6 @@ class _ExpertLoop:
 
         self.cfg, self.sampler, self.run, self.progress = cfg, sampler, run, progress
         self.curriculum = curriculum
-        self.own = np.ones(0, dtype=bool)   # which episodes of the last batch are the stage's
         self.demo_obs, self.demo_act = demo_obs, demo_act
         self.alpha = np.zeros(sampler.alpha_dim)
         self.npg = NPGConfig(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, step_size=cfg.step_size)
@@ -301,25 +300,27 @@ class _ExpertLoop:
         c = self.curriculum
         return c is None or c.is_final(int(self.s["curriculum_stage"]))
 
-    def simulate(self, n: int, deterministic: bool, from_task: bool = False) -> Batch:
+    def simulate(self, n: int, deterministic: bool, curriculum: bool = False
+                 ) -> tuple[Batch, np.ndarray]:
+        """``n`` episodes from the task's own initial state or, with ``curriculum``, from
+        where the curriculum's current stage starts them; also which episodes are that stage's
+        own (all of them without a curriculum)."""
         assert self.policy is not None
         seeds = self.rng.integers(0, _SEED_HIGH, size=n)
         reward = "dense" if self.cfg.reward == "dapg" else self.cfg.reward
-        starts = None
-        self.own = np.ones(n, dtype=bool)
-        if self.curriculum is not None and not from_task:
-            starts, self.own = self.curriculum.starts(int(self.s["curriculum_stage"]),
-                                                      self.rng, n)
+        starts, own = None, np.ones(n, dtype=bool)
+        if curriculum and self.curriculum is not None:
+            starts, own = self.curriculum.starts(int(self.s["curriculum_stage"]), self.rng, n)
         batch = self.sampler.sample(self.policy, np.tile(self.alpha, (n, 1)), seeds,
                                     deterministic, reward, horizon=self.cfg.horizon,
                                     starts=starts)
         self.s["sim_episodes"] += batch.episodes
         self.s["env_steps"] += batch.env_steps
-        return batch
+        return batch, own
 
     def evaluate(self) -> float:
         """Deterministic episodes from the task's real initial state (never a curriculum's)."""
-        batch = self.simulate(self.cfg.eval_episodes, deterministic=True, from_task=True)
+        batch, _ = self.simulate(self.cfg.eval_episodes, deterministic=True)
         self.s["evaluations"] += 1
         self.s["last_success_rate"] = batch.success_rate
         self.s["last_eval_k"] = self.s["k"]   # DAPG iterations behind the evaluated policy
@@ -356,8 +357,8 @@ class _ExpertLoop:
         cfg, s = self.cfg, self.s
         assert self.policy is not None and self.baseline is not None
         k = int(s["k"])
-        batch = self.simulate(cfg.batch_episodes, deterministic=False)
-        own_success = float(batch.successes[self.own].mean())
+        batch, own = self.simulate(cfg.batch_episodes, deterministic=False, curriculum=True)
+        own_success = float(batch.successes[own].mean())
         t0 = time.perf_counter()
         obs, steps = batch.obs, batch.steps
         # V(s_t) for every row plus V(s_T) after each path's last action (GAE bootstrap of the
@@ -563,95 +564,86 @@ def _tree_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _retargeted(cfg: ExpertConfig, folder: Path) -> Path:
-    """``folder/retarget.npz`` for the run's visual demonstration: copied when the demonstration
-    is already retargeted (.npz), else read and retargeted once (kept, so a resumed run and
-    ``herd eval`` use the very same states)."""
-    from herd_core.demos.retarget import RetargetResult, retarget
+def _read_visual_demo(cfg: ExpertConfig):
+    """The run's visual demonstration, read and checked before any run folder is made: a
+    retargeted one (.npz, a RetargetResult) or a DexYCB / DexMV sequence (a VisualDemo)."""
+    from herd_core.demos.retarget import RetargetResult
     from herd_core.demos.visual import load_visual_demo
-    from herd_core.tasks.ycb import parse_ycb_task
+
+    src = Path(cfg.visual_demo)
+    if not src.exists():
+        raise FileNotFoundError(f"visual demonstration not found: {src}")
+    demo = RetargetResult.load(src) if src.is_file() else load_visual_demo(src)
+    obj, _ = parse_ycb_task(cfg.task)
+    if demo.object_name != obj:
+        raise ValueError(f"the visual demonstration {src} shows {demo.object_name}, "
+                         f"but the task is {cfg.task}")
+    return demo
+
+
+def _retargeted(demo, folder: Path) -> Path:
+    """``folder/retarget.npz`` for the run's visual demonstration: written once, from the
+    retargeted demonstration as given or by retargeting the sequence (kept, so that a resumed
+    run and ``herd eval`` use the very same states)."""
+    from herd_core.demos.retarget import RetargetResult, retarget
 
     out = folder / RETARGET_FILE
     if out.is_file():
         return out
-    src = Path(cfg.visual_demo)
-    if not src.exists():
-        raise FileNotFoundError(f"visual demonstration not found: {src}")
-    if src.is_file():
-        result = RetargetResult.load(src)
-    else:
-        result = retarget(load_visual_demo(src))
-    obj, _ = parse_ycb_task(cfg.task)
-    if result.object_name != obj:
-        raise ValueError(f"the visual demonstration {src} shows {result.object_name}, "
-                         f"but the task is {cfg.task}")
+    result = demo if isinstance(demo, RetargetResult) else retarget(demo)
     tmp = folder / (RETARGET_FILE + ".tmp.npz")
     result.save(tmp)
     tmp.replace(out)
     return out
 
 
-def demo_states(retarget_path: str | Path) -> tuple[DemoStates, np.ndarray]:
-    """The retargeted states and the joint targets that drive the hand along them."""
-    from herd_core.demos.retarget import RetargetResult
-
-    r = RetargetResult.load(retarget_path)
-    return DemoStates(hand_qpos=r.hand_qpos, hand_qvel=r.hand_qvel, object_pose=r.object_pose,
-                      object_vel=r.object_vel), r.hand_qpos_without_penalty
-
-
-def demo_pairs(task_id: str, robot: str, states: DemoStates, targets: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(observation, action) pairs of a state-only demonstration, for BC and DAPG's demo term.
+def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
+                       ) -> tuple[DemoStates, np.ndarray, np.ndarray, np.ndarray]:
+    """What a run learns from a retargeted demonstration: its states, the (observation,
+    action) pairs for BC and DAPG's demo term, and the task's reset hand posture (the
+    curriculum's bridge ends there).
 
     Frame t's observation is the env's own, with the simulator set to the frame's state. Its
-    action is the one whose joint targets are ``targets[t + 1]``: the ADROIT hand's actuators
-    are position servos, so a target is where the joint is driven. The targets are the IK
-    solution *without* the penetration penalty, where the human's fingers are: inside the
-    object while it is grasped. A servo holding a finger on the object's surface exerts no
-    force, so targets on the surface (the penalised states themselves) cannot hold anything;
-    targets inside it squeeze, as the human's grasp did."""
+    action is the one whose joint targets are frame t + 1's joints of the IK solution *without*
+    the penetration penalty: the ADROIT hand's actuators are position servos, so a target is
+    where the joint is driven, and without the penalty the fingers are where the human's are,
+    inside the object while it is grasped. A servo holding a finger on the object's surface
+    exerts no force, so targets on the surface (the penalised states themselves) cannot hold
+    anything; targets inside it squeeze, as the human's grasp did."""
+    from herd_core.demos.retarget import RetargetResult
     from herd_core.env import make_env
 
+    r = RetargetResult.load(retarget_path)
+    states = DemoStates(hand_qpos=r.hand_qpos, hand_qvel=r.hand_qvel,
+                        object_pose=r.object_pose, object_vel=r.object_vel)
     env = make_env(task_id, robot, seed=0)
     try:
         obs = np.stack([env.reset(seed=0, options={"start": states.state(t)})[0]
                         for t in range(states.length - 1)])
-        act = np.clip(env.action_for_targets(targets[1:]), -1.0, 1.0)
-    finally:
-        env.close()
-    return obs, act
-
-
-def _reset_hand_qpos(task_id: str, robot: str) -> np.ndarray:
-    from herd_core.env import make_env
-
-    env = make_env(task_id, robot, seed=0)
-    try:
+        act = np.clip(env.action_for_targets(r.hand_qpos_without_penalty[1:]), -1.0, 1.0)
         env.reset(seed=0)
-        return env.hand_qpos()
+        reset_hand_q = env.hand_qpos()
     finally:
         env.close()
+    return states, obs, act, reset_hand_q
 
 
 def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
                   stack: contextlib.ExitStack) -> ExpertResult:
     import tempfile
 
-    src = Path(cfg.visual_demo)
-    if not src.exists():
-        raise FileNotFoundError(f"visual demonstration not found: {src}")
-    demos_sha = _tree_sha256(src)
+    demo = _read_visual_demo(cfg)
+    demos_sha = _tree_sha256(Path(cfg.visual_demo))
     run_dir, checkpoint = _open_run(cfg, out_dir, resume, demos_sha, stack)
     if run_dir is not None:
         folder = run_dir.path
     else:
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="herd-visual-")))
-    retarget_path = _retargeted(cfg, folder)
+    retarget_path = _retargeted(demo, folder)
     task_id = f"{cfg.task}@{retarget_path.resolve()}"
-    states, targets = demo_states(retarget_path)
-    demo_obs, demo_act = demo_pairs(task_id, cfg.robot, states, targets)
-    curriculum = ReverseCurriculum(states, _reset_hand_qpos(task_id, cfg.robot),
+    states, demo_obs, demo_act, reset_hand_q = visual_demo_inputs(task_id, cfg.robot,
+                                                                   retarget_path)
+    curriculum = ReverseCurriculum(states, reset_hand_q,
                                    stage_frames=cfg.curriculum_stage_frames,
                                    bridge_stages=cfg.curriculum_bridge_stages,
                                    replay=cfg.curriculum_replay)

@@ -41,6 +41,23 @@ def quat_error(target_quat: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return world
 
 
+def quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation matrix of a unit quaternion (w, x, y, z)."""
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=np.float64))
+    return r.reshape(3, 3)
+
+
+def intrinsic_xyz_angles(r: np.ndarray) -> np.ndarray:
+    """Angles (a, b, c) with ``r = Rx(a) Ry(b) Rz(c)``: the values of three hinges about x, y, z
+    listed in that order in one body (MuJoCo composes a body's joints about already rotated
+    axes), as the ADROIT arm and the Relocate object have them."""
+    b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
+    a = np.arctan2(-r[1, 2], r[2, 2])
+    c = np.arctan2(-r[0, 1], r[0, 0])
+    return np.array([a, b, c])
+
+
 def body_pose(
     model: mujoco.MjModel, data: mujoco.MjData, body: int | str, point: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:

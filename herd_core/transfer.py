@@ -230,16 +230,9 @@ def load_policy(path: str | Path) -> GaussianMLPPolicy:
 
 
 def alpha_dim(task: str, robot: str) -> int:
-    """D of (task, robot), from the evolution space; builds the assembly, simulates nothing.
-    The ADROIT hand alone (``robot="adroit"``) has D = 0."""
+    """D of (task, robot), from the evolution space; builds the assembly, simulates nothing."""
     from herd_core.assembly.model import evolution_space
-    from herd_core.assembly.source import SOURCE_ROBOT
 
-    if robot == SOURCE_ROBOT:
-        from herd_core.tasks import make_task
-
-        make_task(task)
-        return 0
     return int(evolution_space(robot, task).dim)
 
 

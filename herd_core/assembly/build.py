@@ -34,6 +34,7 @@ from herd_core.assets import adroit_asset_dir
 from herd_core.tasks import Task, make_task
 
 ROBOTS = ("sawyer", "jaco")
+SOURCE_ROBOT = "adroit"   # the hand alone in gym's scene (herd_core.assembly.source), D = 0
 
 # Hand finger → the robosuite gripper finger that replaces it (the rest shrink away).
 FINGER_MAP = {

@@ -15,7 +15,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from herd_core.assembly.build import build_assembly, check_robot
+from herd_core.assembly.build import SOURCE_ROBOT, build_assembly, check_robot
 from herd_core.assembly.parameters import build_space
 from herd_core.assembly.targets import compile_quietly
 from herd_core.evolution import EvolutionSpace, InPlaceEvolver
@@ -40,13 +40,15 @@ def _space(task: str, robot: str) -> EvolutionSpace:
 
 
 def evolution_space(robot: str, task: str = "door") -> EvolutionSpace:
-    """The evolution space of ``robot`` (D = 40 for sawyer, 42 for jaco).
+    """The evolution space of ``robot`` (D = 40 for sawyer, 42 for jaco, 0 for adroit alone).
 
     Names, groups and headline θ are the same for every task; the bound fields differ in the
     task's ADROIT arm joints and the robot's home posture.
     """
-    check_robot(robot)
     make_task(task)
+    if robot == SOURCE_ROBOT:
+        return EvolutionSpace(SOURCE_ROBOT, ())
+    check_robot(robot)
     return _space(task, robot)
 
 

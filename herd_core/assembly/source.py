@@ -16,14 +16,14 @@ from functools import cache
 import mujoco
 import numpy as np
 
-from herd_core.assembly.build import gym_gain_edits
-from herd_core.assembly.model import settle
+from herd_core.assembly.build import SOURCE_ROBOT, gym_gain_edits
+from herd_core.assembly.model import evolution_space, settle
 from herd_core.assembly.targets import compile_quietly
 from herd_core.assets import adroit_asset_dir
 from herd_core.evolution import EvolutionSpace
 from herd_core.tasks import make_task
 
-SOURCE_ROBOT = "adroit"
+__all__ = ["SOURCE_ROBOT", "SourceHandModel", "source_spec"]
 
 
 def source_spec(task_name: str) -> mujoco.MjSpec:
@@ -52,7 +52,7 @@ class SourceHandModel:
     space: EvolutionSpace = field(init=False)
 
     def __post_init__(self) -> None:
-        self.space = EvolutionSpace(SOURCE_ROBOT, ())
+        self.space = evolution_space(SOURCE_ROBOT, self.task)
         self.model = copy.copy(_source_model(self.task))
         self.alpha = np.zeros(0)
 

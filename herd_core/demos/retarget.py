@@ -1110,9 +1110,8 @@ def settle_displacement(result: RetargetResult, seconds: float = 1.0) -> float:
     collision pieces with its mass; nothing else. A start pose that floats or sinks into the
     table, or tilts off its base, moves by more than a few millimetres.
     """
-    from herd_core.tasks.ycb_objects import ycb_object
+    from herd_core.tasks.ycb_objects import add_object_geoms, ycb_object
 
-    info = ycb_object(result.object_name)
     spec = mujoco.MjSpec()
     spec.option.timestep = 0.002
     table = spec.worldbody.add_geom()
@@ -1123,16 +1122,7 @@ def settle_displacement(result: RetargetResult, seconds: float = 1.0) -> float:
     body.pos = result.object_pose[0, :3]
     body.quat = result.object_pose[0, 3:]
     body.add_freejoint()
-    pieces = info.collision or (info.visual,)
-    for k, piece in enumerate(pieces):
-        mesh = spec.add_mesh()
-        mesh.name = f"piece{k}"
-        mesh.file = str(info.path(piece).resolve())
-        geom = body.add_geom()
-        geom.type, geom.meshname, geom.condim = mujoco.mjtGeom.mjGEOM_MESH, f"piece{k}", 4
-        if not info.collision:
-            geom.pos = info.visual_offset
-        geom.mass = info.mass / len(pieces)
+    add_object_geoms(spec, body, ycb_object(result.object_name))   # as the YCB task has it
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)

@@ -38,9 +38,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from herd_core.kinematics import intrinsic_xyz_angles, quat_to_mat
 from herd_core.tasks.base import StepResult, sparse_reward
 from herd_core.tasks.relocate import RelocateTask
-from herd_core.tasks.ycb_objects import YCB_OBJECTS, load_mesh, object_mesh, ycb_object
+from herd_core.tasks.ycb_objects import YCB_OBJECTS, add_object_geoms, object_mesh, ycb_object
 
 TARGET_TOLERANCE = 0.1   # m, object origin to target
 START_JITTER = 0.01      # m, uniform in x and y
@@ -65,20 +66,6 @@ def parse_ycb_task(name: str) -> tuple[str, Path | None]:
     if not path.is_file():
         raise ValueError(f"task {name!r}: demonstration file {path} does not exist")
     return obj, path
-
-
-def _euler_xyz(rot: np.ndarray) -> np.ndarray:
-    """Angles (a, b, c) with rot = Rx(a) Ry(b) Rz(c): the object's three hinges in order."""
-    b = np.arcsin(np.clip(rot[0, 2], -1.0, 1.0))
-    a = np.arctan2(-rot[1, 2], rot[2, 2])
-    c = np.arctan2(-rot[0, 1], rot[0, 0])
-    return np.array([a, b, c])
-
-
-def _quat_mat(q: np.ndarray) -> np.ndarray:
-    r = np.zeros(9)
-    mujoco.mju_quat2Mat(r, np.asarray(q, float))
-    return r.reshape(3, 3)
 
 
 class YcbTask(RelocateTask):
@@ -121,54 +108,7 @@ class YcbTask(RelocateTask):
             spec.delete(geom)
         body.pos = self.start_pos
         body.quat = self.start_quat
-        visual = self._add_mesh(spec, f"{self.object_name}_visual", self.object.visual)
-        g = body.add_geom()
-        g.name, g.type, g.meshname = "ycb_visual", mujoco.mjtGeom.mjGEOM_MESH, visual
-        g.pos = self.object.visual_offset
-        g.contype, g.conaffinity, g.group, g.density = 0, 0, 1, 0.0
-        g.rgba = [0.95, 0.8, 0.1, 1.0]
-        pieces = self.object.collision or (self.object.visual,)
-        hulls = [load_mesh(self.object.path(p)).convex_hull for p in pieces]
-        volumes = np.array([h.volume for h in hulls])
-        self._set_inertia(body, hulls)
-        for k, (piece, vol) in enumerate(zip(pieces, volumes, strict=True)):
-            mesh = self._add_mesh(spec, f"{self.object_name}_collision_{k}", piece)
-            c = body.add_geom()
-            c.name, c.type, c.meshname = f"ycb_collision_{k}", mujoco.mjtGeom.mjGEOM_MESH, mesh
-            if not self.object.collision:
-                c.pos = self.object.visual_offset
-            c.condim, c.group = 4, 3
-            c.mass = self.object.mass * float(vol / volumes.sum())
-            c.rgba = [0.9, 0.7, 0.1, 0.0]
-
-    def _set_inertia(self, body: mujoco.MjsBody, hulls: list) -> None:
-        """The solid's mass properties, uniform density over the collision pieces.
-
-        Written explicitly: the scene's ``<inertial>`` of the ball would otherwise stay (the
-        compiler only infers inertia from geoms for bodies that have none)."""
-        density = self.object.mass / sum(h.volume for h in hulls)
-        masses = np.array([density * h.volume for h in hulls])
-        offset = np.array(self.object.visual_offset) if not self.object.collision else np.zeros(3)
-        coms = np.array([h.center_mass for h in hulls]) + offset
-        com = masses @ coms / masses.sum()
-        inertia = np.zeros((3, 3))
-        for h, m, c in zip(hulls, masses, coms, strict=True):
-            d = c - com
-            inertia += h.moment_inertia * (m / h.mass) + m * (d @ d * np.eye(3) - np.outer(d, d))
-        body.explicitinertial = True
-        body.mass = float(masses.sum())
-        body.ipos = com
-        body.iquat = [1.0, 0.0, 0.0, 0.0]
-        body.inertia = np.zeros(3)
-        body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2],
-                            inertia[0, 1], inertia[0, 2], inertia[1, 2]]
-
-    def _add_mesh(self, spec: mujoco.MjSpec, name: str, relative: str) -> str:
-        mesh = spec.add_mesh()
-        mesh.name = name
-        mesh.scale = [1.0, 1.0, 1.0]   # the ADROIT assets default meshes to millimetres
-        mesh.file = str(self.object.path(relative).resolve())
-        return name
+        add_object_geoms(spec, body, self.object)
 
     # -- binding and scene randomisation --------------------------------------------------------
     def _bind(self, model: mujoco.MjModel) -> None:
@@ -200,9 +140,9 @@ class YcbTask(RelocateTask):
         """Put the object at a world pose (pos + quat wxyz) and velocity (linear, angular;
         world frame) by its six joints, relative to the body frame of the current scene."""
         pose = np.asarray(pose, float)
-        p0, r0 = model.body_pos[self.obj_body], _quat_mat(model.body_quat[self.obj_body])
-        rel = r0.T @ _quat_mat(pose[3:] / np.linalg.norm(pose[3:]))
-        angles = _euler_xyz(rel)
+        p0, r0 = model.body_pos[self.obj_body], quat_to_mat(model.body_quat[self.obj_body])
+        rel = r0.T @ quat_to_mat(pose[3:] / np.linalg.norm(pose[3:]))
+        angles = intrinsic_xyz_angles(rel)
         data.qpos[self.obj_qadr[:3]] = r0.T @ (pose[:3] - p0)
         data.qpos[self.obj_qadr[3:]] = angles
         qvel = np.zeros(6)

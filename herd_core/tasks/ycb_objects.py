@@ -104,3 +104,51 @@ def object_mesh(name: str, data_dir: Path | None = None):
     mesh = load_mesh(obj.path(obj.visual, data_dir)).copy()
     mesh.apply_translation(obj.visual_offset)
     return mesh
+
+
+def add_object_geoms(spec: mujoco.MjSpec, body: mujoco.MjsBody, obj: YcbObject) -> None:
+    """Give ``body`` the object: a visual mesh (no collision, no mass) and its convex collision
+    pieces (or the visual's hull), with the object's mass spread uniformly over the pieces.
+
+    The mass properties are written explicitly: a scene's ``<inertial>`` (Relocate's ball)
+    would otherwise stay, since the compiler only infers inertia for bodies that have none."""
+    visual = _add_mesh(spec, f"{obj.name}_visual", obj.path(obj.visual))
+    g = body.add_geom()
+    g.name, g.type, g.meshname = "ycb_visual", mujoco.mjtGeom.mjGEOM_MESH, visual
+    g.pos = obj.visual_offset
+    g.contype, g.conaffinity, g.group, g.density = 0, 0, 1, 0.0
+    g.rgba = [0.95, 0.8, 0.1, 1.0]
+    pieces = obj.collision or (obj.visual,)
+    offset = np.zeros(3) if obj.collision else np.array(obj.visual_offset)
+    hulls = [load_mesh(obj.path(p)).convex_hull for p in pieces]
+    volumes = np.array([h.volume for h in hulls])
+    masses = obj.mass * volumes / volumes.sum()
+    for k, (piece, mass) in enumerate(zip(pieces, masses, strict=True)):
+        c = body.add_geom()
+        c.name, c.type = f"ycb_collision_{k}", mujoco.mjtGeom.mjGEOM_MESH
+        c.meshname = _add_mesh(spec, f"{obj.name}_collision_{k}", obj.path(piece))
+        c.pos = offset
+        c.condim, c.group = 4, 3
+        c.mass = float(mass)
+        c.rgba = [0.9, 0.7, 0.1, 0.0]
+    coms = np.array([h.center_mass for h in hulls]) + offset
+    com = masses @ coms / masses.sum()
+    inertia = np.zeros((3, 3))
+    for h, m, c in zip(hulls, masses, coms, strict=True):
+        d = c - com
+        inertia += h.moment_inertia * (m / h.mass) + m * (d @ d * np.eye(3) - np.outer(d, d))
+    body.explicitinertial = True
+    body.mass = float(masses.sum())
+    body.ipos = com
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
+    body.inertia = np.zeros(3)
+    body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2],
+                        inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+
+
+def _add_mesh(spec: mujoco.MjSpec, name: str, path: Path) -> str:
+    mesh = spec.add_mesh()
+    mesh.name = name
+    mesh.scale = [1.0, 1.0, 1.0]   # the ADROIT assets default meshes to millimetres
+    mesh.file = str(path.resolve())
+    return name
