@@ -28,6 +28,7 @@ virtual confinement's compliance (≈ mm).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -41,13 +42,17 @@ _SLIDES = {"ARTx": 0, "ARTy": 1, "ARTz": 2}
 _HINGES = {"ARRx": 0, "ARRy": 1, "ARRz": 2}
 
 
-def _axis_rot(axis: int, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    if axis == 0:
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if axis == 1:
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+def _rotate(r: list[list[float]], axis: int, angle: float) -> list[list[float]]:
+    """``r @ R_axis(angle)`` on plain floats: two columns of r mix, the third stays.
+
+    This runs on every env step; a numpy 3x3 product costs more in call overhead than the
+    twelve multiplications here."""
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = ((1, 2), (2, 0), (0, 1))[axis]   # R_axis rotates the (i, j) plane
+    for row in r:
+        ri, rj = row[i], row[j]
+        row[i], row[j] = ri * c + rj * s, rj * c - ri * s
+    return r
 
 
 class AdroitArmKinematics:
@@ -62,16 +67,22 @@ class AdroitArmKinematics:
         if unknown:
             raise ValueError(f"not ADROIT arm joints: {unknown}")
         self.joints = joints
+        self._plan = [(name in _SLIDES, _SLIDES.get(name, _HINGES.get(name, 0))) for name in joints]
+
+    def matrix(self, q) -> np.ndarray:
+        """T(q) as a 4x4 homogeneous transform."""
+        p = [0.0, 0.0, 0.0]
+        r = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        for (slide, axis), value in zip(self._plan, q.tolist(), strict=True):
+            if slide:
+                p[axis] += value
+            else:
+                _rotate(r, axis, value)
+        return np.array([[*r[0], p[0]], [*r[1], p[1]], [*r[2], p[2]], [0.0, 0.0, 0.0, 1.0]])
 
     def transform(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        p = np.zeros(3)
-        r = np.eye(3)
-        for name, value in zip(self.joints, q, strict=True):
-            if name in _SLIDES:
-                p[_SLIDES[name]] += value
-            else:
-                r = r @ _axis_rot(_HINGES[name], value)
-        return p, r
+        t = self.matrix(np.asarray(q, dtype=np.float64))
+        return t[:3, 3].copy(), t[:3, :3].copy()
 
     def coordinates(self, p: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Joint values whose T is closest to (p, r): slides read off p, hinges as XYZ Euler."""
@@ -89,12 +100,17 @@ class AdroitArmKinematics:
         return np.array(out)
 
 
-def _pose_inv(p: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return -r.T @ p, r.T
+def _homogeneous(p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = r, p
+    return t
 
 
-def _pose_mul(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]):
-    return a[0] + a[1] @ b[0], a[1] @ b[1]
+def _rigid_inv(t: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    rt = t[:3, :3].T
+    out[:3, :3], out[:3, 3] = rt, -rt @ t[:3, 3]
+    return out
 
 
 def rotation_error(r_target: np.ndarray, r_current: np.ndarray) -> np.ndarray:
@@ -122,40 +138,51 @@ class EndEffectorController:
     max_step: float = 0.25      # rad per env step: keeps one DLS step in its linear regime
 
     def __post_init__(self) -> None:
-        self._jacp = np.zeros((3, self.model.nv))
-        self._jacr = np.zeros((3, self.model.nv))
-        self._m_inv = _pose_inv(*self.mount_on_flange)
+        nv = self.model.nv
+        # One (6, nv) Jacobian whose halves mj_jacBody fills in place (row blocks are contiguous).
+        self._jac = np.zeros((6, nv))
+        dofs = np.asarray(self.arm_dofs)
+        contiguous = dofs.size and np.array_equal(dofs, np.arange(dofs[0], dofs[0] + dofs.size))
+        self._dof_cols = slice(int(dofs[0]), int(dofs[0]) + dofs.size) if contiguous else dofs
+        self._damp2 = self.damping ** 2
+        self._home = _homogeneous(*self.mount_home)
+        self._home_inv = _rigid_inv(self._home)
+        self._m_inv = _rigid_inv(_homogeneous(*self.mount_on_flange))
 
-    def flange_target(self, q_cmd: np.ndarray, q_servo: np.ndarray):
-        """E* = H·T(q_cmd)·T(q_servo)⁻¹·M⁻¹ (see the module docstring)."""
-        desired = _pose_mul(self.mount_home, self.arm_kin.transform(q_cmd))
-        held = _pose_inv(*self.arm_kin.transform(q_servo))
-        return _pose_mul(_pose_mul(desired, held), self._m_inv)
+    def flange_target(self, q_cmd: np.ndarray, q_servo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """E* = H·T(q_cmd)·T(q_servo)⁻¹·M⁻¹ (see the module docstring), as (p, R)."""
+        kin = self.arm_kin
+        e = self._home @ kin.matrix(q_cmd) @ _rigid_inv(kin.matrix(q_servo)) @ self._m_inv
+        return e[:3, 3], e[:3, :3]
 
     def joint_targets(self, data: mujoco.MjData, q_cmd: np.ndarray, q_servo: np.ndarray,
                       ranges: np.ndarray) -> np.ndarray:
         """One DLS step from the current arm posture toward E*, clipped to ``ranges`` (n, 2)."""
         p_star, r_star = self.flange_target(q_cmd, q_servo)
         b = self.flange_body
-        p, r = data.xpos[b], data.xmat[b].reshape(3, 3)
-        err = np.concatenate([p_star - p, rotation_error(r_star, r)])
-        mujoco.mj_jacBody(self.model, data, self._jacp, self._jacr, b)
-        jac = np.vstack([self._jacp[:, self.arm_dofs], self._jacr[:, self.arm_dofs]])
-        jjt = jac @ jac.T + (self.damping ** 2) * np.eye(6)
+        err = np.empty(6)
+        err[:3] = p_star - data.xpos[b]
+        err[3:] = rotation_error(r_star, data.xmat[b].reshape(3, 3))
+        full = self._jac
+        mujoco.mj_jacBody(self.model, data, full[:3], full[3:], b)
+        jac = full[:, self._dof_cols]
+        jjt = jac @ jac.T
+        jjt.flat[::7] += self._damp2
         # MuJoCo's dense Cholesky: a LAPACK call for a 6x6 system costs milliseconds here when
         # OpenBLAS threads contend with the simulation, this costs microseconds.
         mujoco.mju_cholFactor(jjt, 0.0)
         y = np.empty(6)
         mujoco.mju_cholSolve(y, jjt, err)
         dq = jac.T @ y
-        norm = np.linalg.norm(dq)
+        norm = math.sqrt(float(dq @ dq))
         if norm > self.max_step:
             dq *= self.max_step / norm
         q = data.qpos[self.arm_qpos] + dq
-        return np.clip(q, ranges[:, 0], ranges[:, 1])
+        return np.minimum(np.maximum(q, ranges[:, 0]), ranges[:, 1])
 
     def effective_arm_q(self, data: mujoco.MjData, forearm_body: int) -> np.ndarray:
         """T⁻¹(H⁻¹·X): the ADROIT arm coordinates of the forearm's actual world pose."""
-        x = (data.xpos[forearm_body].copy(), data.xmat[forearm_body].reshape(3, 3).copy())
-        p, r = _pose_mul(_pose_inv(*self.mount_home), x)
+        h = self._home_inv
+        r = h[:3, :3] @ data.xmat[forearm_body].reshape(3, 3)
+        p = h[:3, :3] @ data.xpos[forearm_body] + h[:3, 3]
         return self.arm_kin.coordinates(p, r)

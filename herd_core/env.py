@@ -164,9 +164,10 @@ class HerdEnv(gym.Env):
         set_object(m, d, values["object_pose"], values["object_vel"])
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (self.task.act_dim,):
             raise ValueError(f"action must have {self.task.act_dim} entries, got {a.shape}")
+        a = np.minimum(np.maximum(a, -1.0), 1.0)
         self._apply_action(a)
         mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
         self._steps += 1
@@ -185,14 +186,14 @@ class HerdEnv(gym.Env):
             return
         arm_cmd = q_cmd[self._arm_slice]
         arm_rng = m.jnt_range[self._adroit_arm_jnt]
-        arm_servo = np.clip(arm_cmd, arm_rng[:, 0], arm_rng[:, 1])
+        arm_servo = np.minimum(np.maximum(arm_cmd, arm_rng[:, 0]), arm_rng[:, 1])
         d.ctrl[self._robot_act] = self.controller.joint_targets(
             d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt])
         if self._servo_act.size:
-            grasp = float(np.mean(a[self._grasp_idx]))
+            grasp = float(a[self._grasp_idx].sum()) / self._grasp_idx.size
             rng = m.actuator_ctrlrange[self._servo_act]
-            mid, half = rng.mean(axis=1), 0.5 * (rng[:, 1] - rng[:, 0])
-            d.ctrl[self._servo_act] = mid + self._servo_sign * grasp * half
+            lo, hi = rng[:, 0], rng[:, 1]
+            d.ctrl[self._servo_act] = 0.5 * (lo + hi) + self._servo_sign * grasp * (0.5 * (hi - lo))
 
     def _observe(self) -> np.ndarray:
         hand_q = self.data.qpos[self._hand_qadr].copy()

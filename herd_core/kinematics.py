@@ -12,6 +12,7 @@ through :func:`dls_step`, for a differential-IK end-effector controller.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import mujoco
@@ -52,10 +53,10 @@ def intrinsic_xyz_angles(r: np.ndarray) -> np.ndarray:
     """Angles (a, b, c) with ``r = Rx(a) Ry(b) Rz(c)``: the values of three hinges about x, y, z
     listed in that order in one body (MuJoCo composes a body's joints about already rotated
     axes), as the ADROIT arm and the Relocate object have them."""
-    b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
-    a = np.arctan2(-r[1, 2], r[2, 2])
-    c = np.arctan2(-r[0, 1], r[0, 0])
-    return np.array([a, b, c])
+    # math, not numpy ufuncs: this runs on every env step, on scalars
+    (r00, r01, r02), (_, _, r12), (_, _, r22) = np.asarray(r).tolist()
+    b = math.asin(min(1.0, max(-1.0, r02)))
+    return np.array([math.atan2(-r12, r22), b, math.atan2(-r01, r00)])
 
 
 def body_pose(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -49,11 +51,12 @@ class DoorTask(Task):
     def evaluate(self, model, data):
         hinge = float(data.qpos[self.hinge_adr])
         success = hinge >= OPEN_ANGLE
-        palm = data.site_xpos[self.grasp_site]
-        handle = data.site_xpos[self.handle_site]
-        # gymnasium-robotics 1.4.2's dense reward, term for term (sign of the distance included).
-        dense = 0.1 * float(np.linalg.norm(palm - handle))
+        gap = data.site_xpos[self.grasp_site] - data.site_xpos[self.handle_site]
+        qvel = data.qvel
+        # gymnasium-robotics 1.4.2's dense reward, term for term (sign of the distance included);
+        # few numpy calls, since each one runs cold right after mj_step.
+        dense = 0.1 * math.sqrt(float(gap @ gap))
         dense += -0.1 * (hinge - 1.57) ** 2
-        dense += -1e-5 * float(np.sum(data.qvel ** 2))
+        dense += -1e-5 * float(qvel @ qvel)
         dense += 2.0 * (hinge > 0.2) + 8.0 * (hinge > 1.0) + 10.0 * (hinge > 1.35)
         return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
