@@ -47,6 +47,16 @@ def _cfg(demo, **kw) -> ExpertConfig:
     return ExpertConfig(**base)
 
 
+@pytest.fixture
+def _no_hold(monkeypatch):
+    """Success without the hold condition: the synthetic bottle stands at its target out of
+    the hand's reach, so that these tests exercise the curriculum's bookkeeping."""
+    from herd_core.tasks.ycb import YcbTask
+
+    monkeypatch.setattr(YcbTask, "held", lambda self, data: True)
+
+
+@pytest.mark.usefixtures("_no_hold")
 def test_run_keeps_its_states_and_walks_back(tmp_path):
     demo = _synthetic_demo(tmp_path / "demo.npz")
     res = train_expert(_cfg(demo, iters=6), tmp_path / "run")
@@ -63,6 +73,7 @@ def test_run_keeps_its_states_and_walks_back(tmp_path):
     assert res.success_rate == 1.0 and res.train_iters == 6
 
 
+@pytest.mark.usefixtures("_no_hold")
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     demo = _synthetic_demo(tmp_path / "demo.npz")
     full = train_expert(_cfg(demo), tmp_path / "full")

@@ -97,15 +97,25 @@ def test_object_state_round_trip_and_success():
     at_com = vel[:3] + np.cross(vel[3:], d.xipos[body] - d.xpos[body])
     np.testing.assert_allclose(v6[3:], at_com, atol=1e-9)
     np.testing.assert_allclose(v6[:3], vel[3:], atol=1e-9)
-    # an object held at the target is a success step; away from it is not
+    # At the target but not held (the hand is at its reset pose, far away): no success step.
     target = env.task.target_pos
     hand = env.hand_qpos()
     obs, _ = env.reset(seed=0, options={"start": {"hand_qpos": hand, "object_pose": _pose(target)}})
     np.testing.assert_allclose(obs[-3:], 0.0, atol=1e-9)
+    assert not env.task.held(d) and not env.task.evaluate(m, d).success
+    # Held (the object in the palm touches palm and fingers) at the target: a success step;
+    # held away from it: not.
+    palm = env.task.palm_pos(d).copy()
+    scene = {**env.task.read_scene(m), "target_pos": palm}
+    env.reset(seed=0, options={"scene": scene, "start": {"hand_qpos": hand,
+                                                          "object_pose": _pose(palm)}})
+    touching = {m.geom_bodyid[g] for c in d.contact[:d.ncon] for g in c.geom}
+    assert env.task.held(d), f"object in the palm touches bodies {touching}"
     assert env.task.evaluate(m, d).success
-    away = target + np.array([0.0, 0.0, 1.5 * TARGET_TOLERANCE])
-    env.reset(seed=0, options={"start": {"hand_qpos": hand, "object_pose": _pose(away)}})
-    assert not env.task.evaluate(m, d).success
+    scene["target_pos"] = palm + np.array([0.0, 0.0, 1.5 * TARGET_TOLERANCE])
+    env.reset(seed=0, options={"scene": scene, "start": {"hand_qpos": hand,
+                                                          "object_pose": _pose(palm)}})
+    assert env.task.held(d) and not env.task.evaluate(m, d).success
 
 
 @needs_data

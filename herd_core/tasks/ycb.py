@@ -19,8 +19,15 @@ episode. The name is the whole task identity (a string, so run configs, worker p
 model caches carry it as they carry ``door``).
 
 Success: the object's origin within ``TARGET_TOLERANCE`` = 0.1 m of the target (Relocate's own
-threshold; the mustard bottle is 19 cm tall), with the Hand Manipulation Suite episode rule
-(more than 25 successful steps of 200). Sparse reward +10 / -0.1 as every task.
+threshold; the mustard bottle is 19 cm tall) *while the robot holds it*, with the Hand
+Manipulation Suite episode rule (more than 25 successful steps of 200). Sparse reward +10 / -0.1
+as every task. Held means touching at least ``HOLD_BODIES`` = 2 distinct bodies of the robot
+(thumb and a finger, palm and a finger, or the two pads of a gripper), so the test is the same
+for the hand and for every evolved robot. Why: the demonstrations set the object down on the
+table, so without it the target can be reached by striking the object so that it slides or
+tumbles there; a reverse-curriculum run on the mustard bottle learned exactly that (the bottle
+thrown over 35 cm and lying at the target, the palm 0.6 m away), which is not the paper's
+"grasping and then moving the object" (§5.2).
 
 Reset: the object's start position is jittered by up to ``START_JITTER`` = 1 cm in x and y (so
 that 100 evaluation episodes are 100 different episodes, not one); everything else is the
@@ -44,6 +51,7 @@ from herd_core.tasks.relocate import RelocateTask
 from herd_core.tasks.ycb_objects import YCB_OBJECTS, add_object_geoms, object_mesh, ycb_object
 
 TARGET_TOLERANCE = 0.1   # m, object origin to target
+HOLD_BODIES = 2          # distinct robot bodies the object must touch to count as held
 START_JITTER = 0.01      # m, uniform in x and y
 PREFIX = "ycb:"
 OBJECT_JOINTS = ("OBJTx", "OBJTy", "OBJTz", "OBJRx", "OBJRy", "OBJRz")
@@ -116,6 +124,11 @@ class YcbTask(RelocateTask):
         jids = [self._jnt(j) for j in OBJECT_JOINTS]
         self.obj_qadr = np.array([model.jnt_qposadr[j] for j in jids])
         self.obj_dadr = np.array([model.jnt_dofadr[j] for j in jids])
+        # The robot: every body under the palm's root (the ADROIT forearm, or the target
+        # robot's base in an assembly); table, tracker and object are not.
+        robot_root = model.body_rootid[model.site_bodyid[self.grasp_site]]
+        self._robot_body = model.body_rootid == robot_root
+        self._geom_body = model.geom_bodyid.copy()
 
     def randomize(self, model, rng):
         obj = self.start_pos.copy()
@@ -157,9 +170,19 @@ class YcbTask(RelocateTask):
         data.qvel[self.obj_dadr] = qvel
 
     # -- reward ------------------------------------------------------------------------------------------
+    def held(self, data: mujoco.MjData) -> bool:
+        """Whether the object touches at least HOLD_BODIES distinct robot bodies now."""
+        if data.ncon == 0:
+            return False
+        bodies = self._geom_body[data.contact.geom]          # (ncon, 2)
+        on_object = bodies == self.obj_body
+        other = np.where(on_object[:, 0], bodies[:, 1], bodies[:, 0])
+        touching = other[on_object.any(axis=1) & self._robot_body[other]]
+        return np.unique(touching).size >= HOLD_BODIES
+
     def evaluate(self, model, data):
         obj, palm, target, dist = self.positions(data)
-        success = dist < TARGET_TOLERANCE
+        success = dist < TARGET_TOLERANCE and self.held(data)
         # Relocate's shaped reward, "lifted" measured from the start height of this object
         dense = -0.1 * float(np.linalg.norm(palm - obj))
         if obj[2] > model.body_pos[self.obj_body][2] + 0.02:
@@ -168,5 +191,5 @@ class YcbTask(RelocateTask):
         return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
 
 
-__all__ = ["OBJECT_JOINTS", "START_JITTER", "TARGET_TOLERANCE", "YCB_OBJECTS", "YcbTask",
+__all__ = ["HOLD_BODIES", "OBJECT_JOINTS", "START_JITTER", "TARGET_TOLERANCE", "YCB_OBJECTS", "YcbTask",
            "is_ycb_task", "parse_ycb_task"]
