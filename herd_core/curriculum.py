@@ -16,6 +16,13 @@ policy only has to reach the states the previous stage already solved from. The 
 3. ``task``: the task's own reset, the real initial state. The curriculum ends here; training
    continues on it until the policy is good enough (the caller's stopping rule).
 
+End: ``end_frame`` cuts the demonstration after its last *goal state*. The caller passes the
+last frame whose state the task already counts as a success (``herd expert`` checks every
+frame), because frames after it are not goal states: in the mustard sample the bottle is at the
+target from frame 101 on, but from frame 112 the retargeted fingers (kept outside the object by
+the penetration penalty) no longer touch it, so starting there asks for a new grasp, not for
+the last few steps of the demonstrated one.
+
 Replay: a stage's batch also starts a fraction ``replay`` of its episodes from the stages already
 passed (uniformly over the demonstration frames after the current window; at the bridge and final
 stages, over the whole demonstration). Without it the policy forgets: while it explores a new,
@@ -74,6 +81,7 @@ class ReverseCurriculum:
     stage_frames: int = 10
     bridge_stages: int = 3
     replay: float = 0.5
+    end_frame: int | None = None   # the last frame used (default: the last one); see below
 
     def __post_init__(self) -> None:
         if not 0 <= self.replay < 1:
@@ -84,10 +92,17 @@ class ReverseCurriculum:
             raise ValueError(f"bridge_stages must be >= 0, got {self.bridge_stages}")
         if self.reset_hand_qpos.shape != self.states.hand_qpos.shape[1:]:
             raise ValueError("reset_hand_qpos must have one entry per hand joint")
+        if self.end_frame is not None and not 0 <= self.end_frame < self.states.length:
+            raise ValueError(f"end_frame must be in 0..{self.states.length - 1}, "
+                             f"got {self.end_frame}")
+
+    @property
+    def last(self) -> int:
+        return self.states.length - 1 if self.end_frame is None else int(self.end_frame)
 
     @property
     def demo_stages(self) -> int:
-        return -(-self.states.length // self.stage_frames)   # ceil(T / window)
+        return -(-(self.last + 1) // self.stage_frames)   # ceil(frames / window)
 
     @property
     def n_stages(self) -> int:
@@ -99,7 +114,7 @@ class ReverseCurriculum:
 
     def window(self, stage: int) -> tuple[int, int]:
         """[first, last] start frames of demo stage ``stage`` (0 = the frames before the end)."""
-        last = self.states.length - 1 - stage * self.stage_frames
+        last = self.last - stage * self.stage_frames
         return max(0, last - self.stage_frames + 1), last
 
     def describe(self, stage: int) -> str:
@@ -133,7 +148,7 @@ class ReverseCurriculum:
             first["object_vel"] = np.zeros(6)
             starts = [{k: v.copy() for k, v in first.items()} for _ in range(own)]
         passed_from = self.window(stage)[1] + 1 if stage < self.demo_stages else 0
-        frames = rng.integers(passed_from, self.states.length, size=n_replay)
+        frames = rng.integers(passed_from, self.last + 1, size=n_replay)
         starts += [self.states.state(int(f)) for f in frames]
         return starts, np.arange(n) < own
 

@@ -598,10 +598,11 @@ def _retargeted(demo, folder: Path) -> Path:
 
 
 def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
-                       ) -> tuple[DemoStates, np.ndarray, np.ndarray, np.ndarray]:
+                       ) -> tuple[DemoStates, np.ndarray, np.ndarray, np.ndarray, int | None]:
     """What a run learns from a retargeted demonstration: its states, the (observation,
-    action) pairs for BC and DAPG's demo term, and the task's reset hand posture (the
-    curriculum's bridge ends there).
+    action) pairs for BC and DAPG's demo term, the task's reset hand posture (the
+    curriculum's bridge ends there) and the last frame whose state is a success state of the
+    task (the curriculum's end; None if no frame is).
 
     Frame t's observation is the env's own, with the simulator set to the frame's state. Its
     action is the one whose joint targets are frame t + 1's joints of the IK solution *without*
@@ -621,11 +622,16 @@ def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
         obs = np.stack([env.reset(seed=0, options={"start": states.state(t)})[0]
                         for t in range(states.length - 1)])
         act = np.clip(env.action_for_targets(r.hand_qpos_without_penalty[1:]), -1.0, 1.0)
+        goals = []
+        for t in range(states.length):
+            env.reset(seed=0, options={"start": states.state(t)})
+            if env.task.evaluate(env.model, env.data).success:
+                goals.append(t)
         env.reset(seed=0)
         reset_hand_q = env.hand_qpos()
     finally:
         env.close()
-    return states, obs, act, reset_hand_q
+    return states, obs, act, reset_hand_q, (max(goals) if goals else None)
 
 
 def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
@@ -641,11 +647,11 @@ def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="herd-visual-")))
     retarget_path = _retargeted(demo, folder)
     task_id = f"{cfg.task}@{retarget_path.resolve()}"
-    states, demo_obs, demo_act, reset_hand_q = visual_demo_inputs(task_id, cfg.robot,
-                                                                   retarget_path)
+    states, demo_obs, demo_act, reset_hand_q, last_goal = visual_demo_inputs(
+        task_id, cfg.robot, retarget_path)
     curriculum = ReverseCurriculum(states, reset_hand_q,
                                    stage_frames=cfg.curriculum_stage_frames,
                                    bridge_stages=cfg.curriculum_bridge_stages,
-                                   replay=cfg.curriculum_replay)
+                                   replay=cfg.curriculum_replay, end_frame=last_goal)
     return _run_loop(cfg, task_id, run_dir, checkpoint, demo_obs, demo_act, curriculum,
                      progress, sampler_factory)

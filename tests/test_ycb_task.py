@@ -195,6 +195,15 @@ def test_reverse_curriculum_stages():
     with pytest.raises(ValueError, match="shape"):
         DemoStates(np.zeros((3, 30)), np.zeros((3, 29)), np.zeros((3, 7)), np.zeros((3, 6)))
 
+    # Cut after the last goal state: stages count back from frame 19, replays stay within it.
+    cut = ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), stage_frames=10,
+                            bridge_stages=0, replay=0.5, end_frame=19)
+    assert cut.demo_stages == 2 and [cut.window(k) for k in range(2)] == [(10, 19), (0, 9)]
+    starts, own = cut.starts(1, rng, 400)
+    assert frames([s for s, o in zip(starts, own, strict=True) if not o]) == set(range(10, 20))
+    with pytest.raises(ValueError, match="end_frame"):
+        ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), end_frame=t)
+
 
 @needs_data
 def test_alpha0_of_each_assembly_is_the_hand_alone():
