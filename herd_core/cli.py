@@ -8,6 +8,7 @@ the main module, do not pull torch in.
     herd transfer --task door --robot sawyer --method deps --expert door-v0.pickle --out runs/d0
     herd transfer ... --out runs/d0 --resume          # continue a killed or budget-limited run
     herd eval --task door --robot sawyer --policy runs/d0/policy.npz --alpha 1 --episodes 100
+    herd sweep --task door --robot sawyer --policy door-v0.pickle --base 0 --value 0.3
 """
 
 from __future__ import annotations
@@ -247,6 +248,46 @@ def _eval_run(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- sweep --------------------------------------------------------------------------------------
+def _sweep_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, help="door | hammer | relocate | ycb:<object>...")
+    p.add_argument("--robot", required=True, help="sawyer | jaco")
+    p.add_argument("--policy", type=Path, required=True, help="DAPG pickle or herd .npz")
+    p.add_argument("--base", default="0",
+                   help="the base robot: a number a (α = a·1) or a .json/.npy file (default 0)")
+    p.add_argument("--value", type=float, default=0.3,
+                   help="what each moved component is set to (default 0.3)")
+    p.add_argument("--parameters", default="",
+                   help="comma-separated parameter names (default: all of the robot's)")
+    p.add_argument("--episodes", type=int, default=10, help="per robot (default 10)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _sweep_run(args: argparse.Namespace) -> int:
+    from herd_core.evaluation import sweep_parameters
+    from herd_core.transfer import alpha_dim, load_policy
+
+    names = [n.strip() for n in args.parameters.split(",") if n.strip()] or None
+    try:
+        policy = load_policy(args.policy)
+        base = parse_alpha(args.base, alpha_dim(args.task, args.robot))
+        result = sweep_parameters(policy, args.task, args.robot, base, args.value,
+                                  parameters=names, episodes=args.episodes, seed=args.seed,
+                                  workers=args.workers)
+    except (ValueError, FileNotFoundError) as e:
+        raise CLIError(str(e)) from None
+    if args.json:
+        print(json.dumps({"base_alpha": result.base_alpha.tolist(), "value": result.value,
+                          "episodes": result.episodes, "base_success": result.base_success,
+                          "success": dict(zip(result.names, result.success.tolist(),
+                                              strict=True))}))
+    else:
+        print(result.table())
+    return 0
+
+
 def _export_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, help="door, hammer or relocate")
     p.add_argument("--robot", required=True, help="sawyer or jaco")
@@ -276,6 +317,8 @@ COMMANDS: dict[str, Command] = {
     "transfer": ("transfer a policy from the source robot to a target robot",
                  _transfer_arguments, _transfer_run),
     "eval": ("success rate of a policy on one robot F(alpha)", _eval_arguments, _eval_run),
+    "sweep": ("success of a policy with one evolution parameter at a time moved from a base "
+              "robot", _sweep_arguments, _sweep_run),
     "export": ("write the robot F(alpha) as a standalone MJCF file", _export_arguments, _export_run),
     # (help, add_arguments, run) from a stdlib-only module: torch loads when the command runs
     "expert": __import__("herd_core.expert_cli", fromlist=["COMMAND"]).COMMAND,

@@ -64,3 +64,70 @@ def evaluate(policy, task: str, robot: str, alpha=None, *, episodes: int = 100, 
     succ = hits > SUCCESS_STEPS
     return EvalResult(success_rate=float(succ.mean()), successes=succ, success_steps=hits,
                       returns=rets, seeds=seeds)
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """Success of one policy when one α component at a time is moved from a base robot."""
+
+    names: tuple[str, ...]      # the parameters moved, one robot each
+    base_alpha: np.ndarray      # (D,)
+    value: float                # the value each moved component was set to
+    base_success: float         # success rate on the base robot itself
+    success: np.ndarray         # (len(names),) success rate with that one component moved
+    success_steps: np.ndarray   # (1 + len(names), episodes): the base robot's row first
+    episodes: int
+
+    def table(self) -> str:
+        """The parameters, most harmful first (ties keep the evolution space's order)."""
+        order = np.argsort(self.success, kind="stable")
+        lines = [f"base robot: success {self.base_success:.0%} over {self.episodes} episodes; "
+                 f"each row moves one component to {self.value:g}"]
+        lines += [f"  {self.names[i]:24s} {self.success[i]:6.0%}"
+                  f"  ({self.success[i] - self.base_success:+.0%})" for i in order]
+        return "\n".join(lines)
+
+
+def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
+                     parameters=None, episodes: int = 10, seed: int = 0, workers: int = 2
+                     ) -> SweepResult:
+    """One-at-a-time sensitivity: the success rate of ``policy`` on the base robot F(α_base)
+    and on each robot that differs from it in one evolution parameter, set to ``value``.
+
+    Episodes follow :func:`evaluate`'s protocol (deterministic, scene seeds ``seed + i``), run
+    by the batched sampler: (1 + len(parameters)) × ``episodes`` episodes in all. Where DEPS's
+    Jacobian gives the best direction for a small step, this shows which single parameter
+    breaks a policy when moved far (for the DAPG door expert on Sawyer, at 0.3: only the
+    elbow joint range, see the README)."""
+    from herd_core.assembly.model import evolution_space
+    from herd_core.sampler import Sampler
+
+    space = evolution_space(robot, task)
+    base = np.asarray(base_alpha, dtype=np.float64).reshape(-1)
+    if base.shape != (space.dim,) or not np.isfinite(base).all() or (base < 0).any() \
+            or (base > 1).any():
+        raise ValueError(f"base_alpha must be {space.dim} numbers in [0, 1], got {base.shape}")
+    if not (np.isfinite(value) and 0.0 <= value <= 1.0):
+        raise ValueError(f"value must lie in [0, 1], got {value}")
+    if episodes < 1:
+        raise ValueError("episodes must be at least 1")
+    names = tuple(space.names if parameters is None else parameters)
+    unknown = [n for n in names if n not in space.names]
+    if unknown or not names:
+        raise ValueError(f"unknown evolution parameters {unknown} for {robot}; valid: "
+                         f"{', '.join(space.names)}" if unknown else "no parameters to sweep")
+    robots = [base]
+    for name in names:
+        a = base.copy()
+        a[space.names.index(name)] = value
+        robots.append(a)
+    alphas = np.repeat(np.array(robots), episodes, axis=0)
+    seeds = np.tile(seed + np.arange(episodes), len(robots))
+    noise = np.array([[seed, i] for _ in robots for i in range(episodes)])
+    with Sampler(task, robot, workers=workers, seed=seed) as sampler:
+        batch = sampler.sample(policy, alphas, seeds, deterministic=True, noise_seeds=noise)
+    rates = batch.successes.reshape(len(robots), episodes).mean(axis=1)
+    steps = np.array([p.success_steps for p in batch.paths]).reshape(len(robots), episodes)
+    return SweepResult(names=names, base_alpha=base, value=float(value),
+                       base_success=float(rates[0]), success=rates[1:], success_steps=steps,
+                       episodes=episodes)
