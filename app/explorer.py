@@ -382,8 +382,7 @@ class Explorer:
             self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
                         self.deps_md)
             return
-        self.jacobian_button.disabled = True
-        self.train_button.disabled = True
+        self._set_job_buttons(True)
         self.job_bar.value = 0.0
         self.job_bar.animated = True
         n = settings.n(self.space.dim)
@@ -399,8 +398,7 @@ class Explorer:
         self._enqueue(show)
 
     def _jacobian_done(self, result: JacobianResult | None, error: BaseException | None) -> None:
-        self.jacobian_button.disabled = False
-        self.train_button.disabled = False
+        self._set_job_buttons(False)
         self.job_bar.animated = False
         if error is not None or result is None:
             self.job_bar.value = 0.0
@@ -423,6 +421,60 @@ class Explorer:
             f"**{angle}**; {result.wall_time:.1f} s")
         self.step_button.disabled = not np.array_equal(result.alpha, self.env.alpha)
         self.step_button.hint = "α ← clip(α + l)"
+
+    def _set_job_buttons(self, disabled: bool) -> None:
+        for button in (self.jacobian_button, self.train_button, self.sweep_button):
+            button.disabled = disabled
+
+    def _start_sweep(self) -> None:
+        """Simulation thread: one-at-a-time sensitivity of the replayed policy around α."""
+        from herd_core.evaluation import sweep_parameters
+
+        alpha = self.env.alpha
+        policy = (self.replay.policy or zero_policy(self.replay.obs_dim,
+                                                    self.replay.act_dim)).copy()
+        value, episodes = float(self.sweep_value_number.value), int(self.sweep_episodes_number.value)
+        cfg = self.config
+
+        def job(report: Callable[[float, str], None], check: Callable[[], None]) -> Any:
+            sampler = self._ensure_sampler()
+
+            def progress(fraction: float) -> None:
+                check()
+                report(fraction, f"sweep: {fraction:.0%} of {self.space.dim + 1} robots")
+
+            return sweep_parameters(policy, cfg.task, cfg.robot, alpha, value,
+                                    episodes=episodes, seed=cfg.seed, sampler=sampler,
+                                    horizon=cfg.deps.horizon, progress=progress)
+
+        if not self.jobs.submit("sweep", job, on_progress=self._post_progress,
+                                on_done=lambda r, e: self._enqueue(lambda: self._sweep_done(r, e))):
+            self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
+                        self.sweep_md)
+            return
+        self._set_job_buttons(True)
+        self.job_bar.value = 0.0
+        self.job_bar.animated = True
+        self.sweep_md.content = (f"sweeping at mean α = {alpha.mean():.3f}: {self.space.dim} "
+                                 f"robots + the base, {episodes} episode(s) each...")
+
+    def _sweep_done(self, result: Any, error: BaseException | None) -> None:
+        self._set_job_buttons(False)
+        self.job_bar.animated = False
+        if error is not None or result is None:
+            self.job_bar.value = 0.0
+            self._error("Sweep failed", f"{type(error).__name__}: {error}", self.sweep_md)
+            return
+        self.job_bar.value = 100.0
+        change = result.success - result.base_success
+        self.sweep_bars.content = signed_bars(
+            result.names, change, value_format="{:+.0%}",
+            title=f"success change with one parameter at {result.value:g}")
+        worst = np.argsort(change, kind="stable")[:3]
+        self.sweep_md.content = (
+            f"base robot: success **{result.base_success:.0%}** ({result.episodes} episodes "
+            "per robot); most harmful: "
+            + ", ".join(f"{result.names[i]} ({result.success[i]:.0%})" for i in worst))
 
     def _take_step(self) -> None:
         r = self._jacobian
@@ -474,8 +526,7 @@ class Explorer:
             self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
                         self.train_md)
             return
-        self.jacobian_button.disabled = True
-        self.train_button.disabled = True
+        self._set_job_buttons(True)
         self.job_bar.value = 0.0
         self.job_bar.animated = True
         self.train_md.content = f"training {k} NPG iterations at mean α = {alpha.mean():.3f}..."
@@ -488,8 +539,7 @@ class Explorer:
 
     def _training_done(self, trainer: Trainer | None, error: BaseException | None,
                        alpha: np.ndarray) -> None:
-        self.jacobian_button.disabled = False
-        self.train_button.disabled = False
+        self._set_job_buttons(False)
         self.job_bar.animated = False
         if error is not None or trainer is None:
             self._error("Training failed", f"{type(error).__name__}: {error}", self.train_md)
@@ -570,6 +620,17 @@ class Explorer:
             self.step_bars = gui.add_html("")
             self.step_button = gui.add_button("Take step", icon=viser.Icon.ARROW_RIGHT,
                                               disabled=True, hint="estimate J first")
+            with gui.add_folder("one parameter at a time", expand_by_default=False):
+                self.sweep_value_number = gui.add_number(
+                    "moved to", 0.3, min=0.0, max=1.0, step=0.05,
+                    hint="each robot of the sweep sets one α component to this value")
+                self.sweep_episodes_number = gui.add_number("episodes per robot", 5, min=1,
+                                                            step=1)
+                self.sweep_button = gui.add_button(
+                    "Sweep parameters", icon=viser.Icon.ADJUSTMENTS,
+                    hint="success of the replayed policy with one parameter moved at a time")
+                self.sweep_md = gui.add_markdown("")
+                self.sweep_bars = gui.add_html("")
             self.k_number = gui.add_number("k iterations", cfg.train.iterations, min=1, step=1)
             self.train_button = gui.add_button("Train k iterations", icon=viser.Icon.BARBELL)
             self.train_md = gui.add_markdown("")
@@ -617,6 +678,7 @@ class Explorer:
         self.jacobian_button.on_click(lambda _: self._enqueue(self._start_jacobian))
         self.step_button.on_click(lambda _: self._enqueue(self._take_step))
         self.train_button.on_click(lambda _: self._enqueue(self._start_training))
+        self.sweep_button.on_click(lambda _: self._enqueue(self._start_sweep))
         self.load_run_button.on_click(
             lambda _: self._enqueue(lambda p=str(self.run_path.value): self._load_run(p)))
         self.phase_slider.on_update(self._on_phase)

@@ -7,6 +7,8 @@ alone, and results do not depend on how episodes are split across workers.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +68,11 @@ def evaluate(policy, task: str, robot: str, alpha=None, *, episodes: int = 100, 
                       returns=rets, seeds=seeds)
 
 
+# Episodes per sampler call in a sweep: enough to keep every worker's lockstep envs busy,
+# few enough that progress (and the explorer's cancel) come often.
+_SWEEP_CALL_EPISODES = 40
+
+
 @dataclass(frozen=True)
 class SweepResult:
     """Success of one policy when one α component at a time is moved from a base robot."""
@@ -89,8 +96,9 @@ class SweepResult:
 
 
 def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
-                     parameters=None, episodes: int = 10, seed: int = 0, workers: int = 2
-                     ) -> SweepResult:
+                     parameters=None, episodes: int = 10, seed: int = 0, workers: int = 2,
+                     sampler=None, horizon: int = HORIZON,
+                     progress: Callable[[float], None] | None = None) -> SweepResult:
     """One-at-a-time sensitivity: the success rate of ``policy`` on the base robot F(α_base)
     and on each robot that differs from it in one evolution parameter, set to ``value``.
 
@@ -98,7 +106,12 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
     by the batched sampler: (1 + len(parameters)) × ``episodes`` episodes in all. Where DEPS's
     Jacobian gives the best direction for a small step, this shows which single parameter
     breaks a policy when moved far (for the DAPG door expert on Sawyer, at 0.3: only the
-    elbow joint range, see the README)."""
+    elbow joint range, see the README).
+
+    ``sampler``: an open :class:`herd_core.sampler.Sampler` of the same task and robot to use
+    (the explorer's); else one with ``workers`` processes is started and closed here.
+    ``horizon`` < 200 shortens episodes (tests; success needs more than 25 steps).
+    ``progress`` is called with the fraction of robots done, one robot at a time."""
     from herd_core.assembly.model import evolution_space
     from herd_core.sampler import Sampler
 
@@ -121,13 +134,25 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
         a = base.copy()
         a[space.names.index(name)] = value
         robots.append(a)
-    alphas = np.repeat(np.array(robots), episodes, axis=0)
-    seeds = np.tile(seed + np.arange(episodes), len(robots))
-    noise = np.array([[seed, i] for _ in robots for i in range(episodes)])
-    with Sampler(task, robot, workers=workers, seed=seed) as sampler:
-        batch = sampler.sample(policy, alphas, seeds, deterministic=True, noise_seeds=noise)
-    rates = batch.successes.reshape(len(robots), episodes).mean(axis=1)
-    steps = np.array([p.success_steps for p in batch.paths]).reshape(len(robots), episodes)
+    if sampler is not None and (sampler.task, sampler.robot) != (task, robot):
+        raise ValueError(f"the sampler runs {sampler.task}/{sampler.robot}, not {task}/{robot}")
+    seeds = seed + np.arange(episodes)
+    noise = np.array([[seed, i] for i in range(episodes)])
+    with contextlib.ExitStack() as stack:
+        if sampler is None:
+            sampler = stack.enter_context(Sampler(task, robot, workers=workers, seed=seed))
+        steps = np.zeros((len(robots), episodes), dtype=int)
+        per_call = max(1, _SWEEP_CALL_EPISODES // episodes)   # robots per sample() call
+        for k in range(0, len(robots), per_call):
+            group = robots[k:k + per_call]
+            batch = sampler.sample(policy, np.repeat(np.array(group), episodes, axis=0),
+                                   np.tile(seeds, len(group)), deterministic=True,
+                                   noise_seeds=np.tile(noise, (len(group), 1)), horizon=horizon)
+            steps[k:k + len(group)] = np.reshape([p.success_steps for p in batch.paths],
+                                                 (len(group), episodes))
+            if progress is not None:
+                progress((k + len(group)) / len(robots))
+    rates = (steps > SUCCESS_STEPS).mean(axis=1)
     return SweepResult(names=names, base_alpha=base, value=float(value),
                        base_success=float(rates[0]), success=rates[1:], success_steps=steps,
                        episodes=episodes)

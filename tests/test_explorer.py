@@ -256,6 +256,16 @@ def test_jacobian_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
     assert ex.step_button.disabled  # the estimate belongs to the old robot
 
 
+def test_sweep_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
+    ex.sweep_episodes_number.value = 1
+    ex.sweep_button.value = True
+    assert ex.wait_for_jobs()
+    assert ex.job_bar.value == 100.0, ex.sweep_md.content
+    assert count_bars(ex.sweep_bars.content) == ex.space.dim
+    assert "base robot: success" in ex.sweep_md.content
+    assert not ex.sweep_button.disabled and not ex.jacobian_button.disabled
+
+
 def test_bad_policy_file_shows_an_error_and_keeps_running(ex: Explorer, tmp_path: Path) -> None:
     for name, content in (("bad.npz", b"not a zip"), ("bad.pickle", b"\x80\x04garbage"),
                           ("missing.npz", None)):
