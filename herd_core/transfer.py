@@ -92,6 +92,13 @@ RUNTIME_FIELDS = ("max_iters", "workers", "envs_per_worker")
 _SEED_HIGH = 2**31 - 1
 
 
+def reaches(rate: float, threshold: float) -> bool:
+    """``rate >= threshold``, compared at the three decimals the paper writes its thresholds
+    with: q = 0.667 means 2/3, so 16 of 24 evaluation episodes (0.6667) reach it, while
+    19 of 24 (0.792) still do not reach 0.8."""
+    return round(float(rate), 3) >= threshold
+
+
 @dataclass(frozen=True)
 class TransferConfig(JsonConfig):
     """Everything a transfer run depends on; defaults are the paper's (table 5)."""
@@ -390,7 +397,7 @@ class _Loop:
         rate = self.evaluate(target)     # line 5
         record = self.base_record("check") | {"success_rate": rate, "threshold": cfg.q,
                                               "check_target": target.tolist()}
-        if rate >= cfg.q:
+        if reaches(rate, cfg.q):
             s["phase_start_counts"] = counts
             s["phase_record"] = {"phase": s["phase"], "method": cfg.method,
                                  "alpha_start": alpha.tolist(), "l": s["l"].tolist(),
@@ -439,7 +446,7 @@ class _Loop:
         record = self.base_record("final_check") | {"success_rate": rate,
                                                     "threshold": self.cfg.target_success}
         s["phase_record"]["check_success_rate"] = rate
-        if rate >= self.cfg.target_success:
+        if reaches(rate, self.cfg.target_success):
             s["phase_record"]["skipped"] = True
             self.close_phase(final_success_rate=rate)
             s["stage"] = "done"
@@ -473,7 +480,7 @@ class _Loop:
         s["train_iters"] += 1
         rate = None
         if s["e"] % cfg.eval_every == 0 or (cfg.eval_on_batch_success
-                                            and batch.success_rate >= threshold):
+                                            and reaches(batch.success_rate, threshold)):
             rate = self.evaluate(s["target"])
         record = self.base_record("final_train" if final else "train") | {
             "success_rate": rate, "batch_success_rate": batch.success_rate,
@@ -481,7 +488,7 @@ class _Loop:
             "kl": stats.kl, "grad_norm": stats.grad_norm, "npg_stepped": stats.stepped,
             "vf_mse_before": fit["mse_before"], "vf_mse_after": fit["mse_after"],
             "sample_time": round(batch.wall_time, 4), "update_time": round(update_time, 4)}
-        if rate is not None and rate >= threshold:
+        if rate is not None and reaches(rate, threshold):
             if final:
                 self.close_phase(final_success_rate=rate)
                 s["stage"] = "done"

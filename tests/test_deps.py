@@ -263,3 +263,11 @@ def test_beta_schedule_window_shrinks() -> None:
         beta_schedule(rng, 1, 1.0)
     with pytest.raises(ValueError):
         beta_schedule(rng, -1, 0.5)
+
+
+def test_thresholds_are_compared_at_three_decimals():
+    from herd_core.transfer import reaches
+
+    assert reaches(16 / 24, 0.667)          # the paper's q is 2/3
+    assert not reaches(15 / 24, 0.667)
+    assert not reaches(19 / 24, 0.8) and reaches(20 / 25, 0.8)
