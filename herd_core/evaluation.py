@@ -111,7 +111,7 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
     ``sampler``: an open :class:`herd_core.sampler.Sampler` of the same task and robot to use
     (the explorer's); else one with ``workers`` processes is started and closed here.
     ``horizon`` < 200 shortens episodes (tests; success needs more than 25 steps).
-    ``progress`` is called with the fraction of robots done, one robot at a time."""
+    ``progress`` is called with the fraction of robots done after each sampler call."""
     from herd_core.assembly.model import evolution_space
     from herd_core.sampler import Sampler
 
@@ -125,10 +125,12 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
     names = tuple(space.names if parameters is None else parameters)
+    if not names:
+        raise ValueError(f"no evolution parameters to sweep ({robot} has D = {space.dim})")
     unknown = [n for n in names if n not in space.names]
-    if unknown or not names:
+    if unknown:
         raise ValueError(f"unknown evolution parameters {unknown} for {robot}; valid: "
-                         f"{', '.join(space.names)}" if unknown else "no parameters to sweep")
+                         f"{', '.join(space.names)}")
     robots = [base]
     for name in names:
         a = base.copy()
