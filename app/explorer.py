@@ -281,6 +281,16 @@ class Explorer:
     def _load_run(self, path: str | Path) -> bool:
         try:
             run = load_run(path)
+            cfg = self.config
+            if str(run.config.get("kind", "")).startswith("herd-expert"):
+                raise ValueError(f"{run.path} is an expert run (herd expert), which has no "
+                                 "evolution phases; load its policy.npz (or a checkpoint's "
+                                 "policy file) in the Policy tab to replay it")
+            ran = (run.config.get("task"), run.config.get("robot"))
+            if ran != (cfg.task, cfg.robot):
+                raise ValueError(f"the run is {ran[0]} on {ran[1]}; this explorer shows "
+                                 f"{cfg.task} on {cfg.robot} (start it with --task {ran[0]} "
+                                 f"--robot {ran[1]})")
             if run.phases and run.phase_alpha(0).size != self.space.dim:
                 raise ValueError(f"the run's α has {run.phase_alpha(0).size} entries, the "
                                  f"{self.config.robot} evolution has {self.space.dim}")

@@ -467,6 +467,16 @@ def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Pa
     ex.load_run_button.value = True
     ex.settle()
     assert "Run not loaded" in ex.run_md.content
+    from herd_core.runs import RunDir
+
+    RunDir.create(tmp_path / "hammer", {"task": "hammer", "robot": "sawyer", "method": "deps"})
+    RunDir.create(tmp_path / "expert", {"kind": "herd-expert-v1", "task": "door",
+                                        "robot": "sawyer"})
+    for name, message in (("hammer", "the run is hammer on sawyer"), ("expert", "expert run")):
+        ex.run_path.value = str(tmp_path / name)
+        ex.load_run_button.value = True
+        ex.settle()
+        assert "Run not loaded" in ex.run_md.content and message in ex.run_md.content
     ex.run_path.value = str(tmp_path / "run")
     ex.load_run_button.value = True
     ex.settle()
