@@ -386,15 +386,8 @@ class Explorer:
             return estimate_jacobian_job(sampler, policy.copy(), alpha, settings, seed,
                                          report, check, chunk=self._chunk())
 
-        if not self.jobs.submit("jacobian", job, on_progress=self._post_progress,
-                                on_done=lambda r, e: self._enqueue(
-                                    lambda: self._jacobian_done(r, e))):
-            self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
-                        self.deps_md)
+        if not self._submit_job("jacobian", job, self._jacobian_done, self.deps_md):
             return
-        self._set_job_buttons(True)
-        self.job_bar.value = 0.0
-        self.job_bar.animated = True
         n = settings.n(self.space.dim)
         self.deps_md.content = (f"estimating J at mean α = {alpha.mean():.3f}: {n} perturbed "
                                 f"robots + 1, {settings.episodes} episode(s) each, "
@@ -407,14 +400,35 @@ class Explorer:
 
         self._enqueue(show)
 
-    def _jacobian_done(self, result: JacobianResult | None, error: BaseException | None) -> None:
+    def _submit_job(self, name: str, job: Callable[..., Any],
+                    done: Callable[[Any, BaseException | None], None], where: Any) -> bool:
+        """Simulation thread: hand ``job`` to the job thread (``done`` comes back here), lock
+        the job buttons and reset the bar; False, with a message at ``where``, if busy."""
+        if not self.jobs.submit(name, job, on_progress=self._post_progress,
+                                on_done=lambda r, e: self._enqueue(lambda: done(r, e))):
+            self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish", where)
+            return False
+        self._set_job_buttons(True)
+        self.job_bar.value = 0.0
+        self.job_bar.animated = True
+        return True
+
+    def _job_finished(self, failed: str, ok: bool, error: BaseException | None,
+                      where: Any) -> bool:
+        """Simulation thread: a job ended; buttons and bar back, its error shown. True if ok."""
         self._set_job_buttons(False)
         self.job_bar.animated = False
-        if error is not None or result is None:
+        if error is not None or not ok:
             self.job_bar.value = 0.0
-            self._error("Jacobian failed", f"{type(error).__name__}: {error}", self.deps_md)
-            return
+            self._error(failed, f"{type(error).__name__}: {error}", where)
+            return False
         self.job_bar.value = 100.0
+        return True
+
+    def _jacobian_done(self, result: JacobianResult | None, error: BaseException | None) -> None:
+        ok = self._job_finished("Jacobian failed", result is not None, error, self.deps_md)
+        if not ok or result is None:
+            return
         self._jacobian = result
         names = self.space.names
         self.jacobian_bars.content = signed_bars(
@@ -457,25 +471,15 @@ class Explorer:
                                     episodes=episodes, seed=cfg.seed, sampler=sampler,
                                     horizon=cfg.deps.horizon, progress=progress)
 
-        if not self.jobs.submit("sweep", job, on_progress=self._post_progress,
-                                on_done=lambda r, e: self._enqueue(lambda: self._sweep_done(r, e))):
-            self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
-                        self.sweep_md)
+        if not self._submit_job("sweep", job, self._sweep_done, self.sweep_md):
             return
-        self._set_job_buttons(True)
-        self.job_bar.value = 0.0
-        self.job_bar.animated = True
         self.sweep_md.content = (f"sweeping at mean α = {alpha.mean():.3f}: {self.space.dim} "
                                  f"robots + the base, {episodes} episode(s) each...")
 
     def _sweep_done(self, result: Any, error: BaseException | None) -> None:
-        self._set_job_buttons(False)
-        self.job_bar.animated = False
-        if error is not None or result is None:
-            self.job_bar.value = 0.0
-            self._error("Sweep failed", f"{type(error).__name__}: {error}", self.sweep_md)
+        ok = self._job_finished("Sweep failed", result is not None, error, self.sweep_md)
+        if not ok or result is None:
             return
-        self.job_bar.value = 100.0
         change = result.success - result.base_success
         self.sweep_bars.content = signed_bars(
             result.names, change, value_format="{:+.0%}",
@@ -530,15 +534,9 @@ class Explorer:
                 self._enqueue(lambda s=stats: self._train_point(s))
             return trainer
 
-        if not self.jobs.submit("training", job, on_progress=self._post_progress,
-                                on_done=lambda r, e: self._enqueue(
-                                    lambda: self._training_done(r, e, alpha))):
-            self._error("Busy", f"wait for the running job ({self.jobs.busy}) to finish",
-                        self.train_md)
+        if not self._submit_job("training", job, lambda r, e: self._training_done(r, e, alpha),
+                                self.train_md):
             return
-        self._set_job_buttons(True)
-        self.job_bar.value = 0.0
-        self.job_bar.animated = True
         self.train_md.content = f"training {k} NPG iterations at mean α = {alpha.mean():.3f}..."
 
     def _train_point(self, stats: IterationStats) -> None:
@@ -549,12 +547,9 @@ class Explorer:
 
     def _training_done(self, trainer: Trainer | None, error: BaseException | None,
                        alpha: np.ndarray) -> None:
-        self._set_job_buttons(False)
-        self.job_bar.animated = False
-        if error is not None or trainer is None:
-            self._error("Training failed", f"{type(error).__name__}: {error}", self.train_md)
+        ok = self._job_finished("Training failed", trainer is not None, error, self.train_md)
+        if not ok or trainer is None:
             return
-        self.job_bar.value = 100.0
         label = f"trained {trainer.iterations} its (mean α {alpha.mean():.2f})"
         self.replay.set_policy(trainer.policy, label)
         self.policy_md.content = f"replaying **{label}**"
