@@ -116,10 +116,7 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
     from herd_core.sampler import Sampler
 
     space = evolution_space(robot, task)
-    base = np.asarray(base_alpha, dtype=np.float64).reshape(-1)
-    if base.shape != (space.dim,) or not np.isfinite(base).all() or (base < 0).any() \
-            or (base > 1).any():
-        raise ValueError(f"base_alpha must be {space.dim} numbers in [0, 1], got {base.shape}")
+    base = space.validate(base_alpha)
     if not (np.isfinite(value) and 0.0 <= value <= 1.0):
         raise ValueError(f"value must lie in [0, 1], got {value}")
     if episodes < 1:

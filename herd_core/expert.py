@@ -619,14 +619,13 @@ def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
                         object_pose=r.object_pose, object_vel=r.object_vel)
     env = make_env(task_id, robot, seed=0)
     try:
-        obs = np.stack([env.reset(seed=0, options={"start": states.state(t)})[0]
-                        for t in range(states.length - 1)])
-        act = np.clip(env.action_for_targets(r.hand_qpos_without_penalty[1:]), -1.0, 1.0)
-        goals = []
-        for t in range(states.length):
-            env.reset(seed=0, options={"start": states.state(t)})
+        observed, goals = [], []
+        for t in range(states.length):   # one reset per frame: its observation and success
+            observed.append(env.reset(seed=0, options={"start": states.state(t)})[0])
             if env.task.evaluate(env.model, env.data).success:
                 goals.append(t)
+        obs = np.stack(observed[:-1])     # the last frame has no next frame to act toward
+        act = np.clip(env.action_for_targets(r.hand_qpos_without_penalty[1:]), -1.0, 1.0)
         env.reset(seed=0)
         reset_hand_q = env.hand_qpos()
     finally:
