@@ -21,5 +21,29 @@ class JsonConfig:
             raise ValueError(f"unknown {cls.__name__} fields: {', '.join(sorted(unknown))}")
         return cls(**d)
 
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """The fields that have a default, in :meth:`to_json`'s form."""
+        out = {}
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            if f.default is not dataclasses.MISSING:
+                value = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                value = f.default_factory()
+            else:
+                continue
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
     def replace(self, **changes: Any) -> Self:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+    @classmethod
+    def changed_settings(cls, saved: dict[str, Any], asked: dict[str, Any],
+                         may_change: tuple[str, ...]) -> list[str]:
+        """The settings of ``asked`` that differ from a run's ``saved`` config.json, except
+        ``may_change``. A setting added after the run started is absent from its file; the
+        run used what is now its default (new settings default to the old behaviour)."""
+        defaults = cls.defaults()
+        return [k for k in asked if k not in may_change
+                and saved.get(k, defaults.get(k)) != asked[k]]

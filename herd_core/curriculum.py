@@ -29,6 +29,13 @@ stages, over the whole demonstration). Without it the policy forgets: while it e
 still unsolved window it gets no successes, hence no gradient but noise, and drifts away from
 what solved the later frames (measured: after ~50 iterations on an unsolved window, the frames
 just after it went from 60 % to 0 %). Only the current stage's episodes decide moving on.
+Uniform replay spreads thin over a long demonstration: at the mustard sample's frames 67-69,
+with 20 replay episodes a batch over 42 passed frames, the policy went in 200 iterations from
+passing frames 70-72 to 0-4 % from frame 72 while frames 85-95 stayed at 90-100 %. The frames
+just after the window are the ones the current stage's episodes have to reach, so with
+``replay_recent`` = N half of the replay episodes (rounded down) start from the N frames right
+after the window and the rest from all passed frames; at the bridge and final stages "right
+after" is the demonstration's first N frames.
 
 Moving on is the caller's decision (``herd expert`` steps back when the current stage's
 episodes of a training batch succeed at the configured rate). Everything here is pure and
@@ -82,6 +89,8 @@ class ReverseCurriculum:
     bridge_stages: int = 3
     replay: float = 0.5
     end_frame: int | None = None   # the last frame used (default: the last one); see below
+    replay_recent: int = 0         # frames just after the window that half the replay comes
+                                   # from (0: all replay uniform over the passed frames)
 
     def __post_init__(self) -> None:
         if not 0 <= self.replay < 1:
@@ -90,6 +99,8 @@ class ReverseCurriculum:
             raise ValueError(f"stage_frames must be >= 1, got {self.stage_frames}")
         if self.bridge_stages < 0:
             raise ValueError(f"bridge_stages must be >= 0, got {self.bridge_stages}")
+        if self.replay_recent < 0:
+            raise ValueError(f"replay_recent must be >= 0, got {self.replay_recent}")
         if self.reset_hand_qpos.shape != self.states.hand_qpos.shape[1:]:
             raise ValueError("reset_hand_qpos must have one entry per hand joint")
         if self.end_frame is not None and not 0 <= self.end_frame < self.states.length:
@@ -148,7 +159,12 @@ class ReverseCurriculum:
             first["object_vel"] = np.zeros(6)
             starts = [{k: v.copy() for k, v in first.items()} for _ in range(own)]
         passed_from = self.window(stage)[1] + 1 if stage < self.demo_stages else 0
-        frames = rng.integers(passed_from, self.last + 1, size=n_replay)
+        n_recent = n_replay // 2 if self.replay_recent > 0 and passed_from <= self.last else 0
+        recent_to = min(passed_from + self.replay_recent - 1, self.last)
+        frames = rng.integers(passed_from, self.last + 1, size=n_replay - n_recent)
+        if n_recent:
+            frames = np.concatenate([rng.integers(passed_from, recent_to + 1, size=n_recent),
+                                     frames])
         starts += [self.states.state(int(f)) for f in frames]
         return starts, np.arange(n) < own
 

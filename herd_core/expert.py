@@ -13,7 +13,10 @@ Steps (each a metrics line and a committed checkpoint, :mod:`herd_core.runs`):
 * ``dapg`` (steps 1..iters): one DAPG iteration k = 0, 1, ...: ``batch_episodes`` stochastic
   episodes at α = 0 with the training ``reward``, GAE advantages from the value baseline, a
   demo-augmented NPG step (:func:`herd_core.dapg.dapg_update`), a baseline fit; every
-  ``eval_every``-th iteration an evaluation.
+  ``eval_every``-th iteration an evaluation. With a reverse curriculum (visual
+  demonstrations), the iteration whose batch passes a stage also writes
+  ``RUN/phases/SSSS.json`` (the stage, its start states, the counters) and ``SSSS.npz``
+  (the policy after that iteration).
 
 Reward. DAPG trained with the shaped reward of the original ``-v0`` environments. The tasks'
 ``dense`` reward is gymnasium-robotics 1.4.2's ``-v1`` one, which differs in one term: the
@@ -132,6 +135,8 @@ class ExpertConfig(JsonConfig):
     curriculum_advance: float = 0.8     # success rate of a training batch's episodes from the
                                         # current stage that moves a stage back
     curriculum_replay: float = 0.5      # share of a batch replaying the stages already passed
+    curriculum_replay_recent: int = 0   # frames after the window that half the replay starts
+                                        # from (0: uniform over all passed frames)
     # -- runtime --
     workers: int = 2
     envs_per_worker: int = 4
@@ -165,6 +170,7 @@ class ExpertConfig(JsonConfig):
         need(self.curriculum_bridge_stages >= 0, "curriculum_bridge_stages must be >= 0")
         need(0 < self.curriculum_advance <= 1, "curriculum_advance must lie in (0, 1]")
         need(0 <= self.curriculum_replay < 1, "curriculum_replay must lie in [0, 1)")
+        need(self.curriculum_replay_recent >= 0, "curriculum_replay_recent must be >= 0")
         need(self.reward in EXPERT_REWARDS,
              f"unknown reward {self.reward!r}; valid: {', '.join(EXPERT_REWARDS)}")
         need(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
@@ -397,6 +403,7 @@ class _ExpertLoop:
                           "stage_success_rate": own_success}
             if not trained_on_task and own_success >= cfg.curriculum_advance:
                 s["curriculum_stage"] = stage + 1
+                self._stage_passed(stage, own_success)
         self.commit({"kind": "dapg", "k": k, "success_rate": rate, **curriculum,
                      "batch_success_rate": batch.success_rate,
                      "batch_return": float(np.mean([r.sum() for r in rewards])),
@@ -409,6 +416,21 @@ class _ExpertLoop:
                      "vf_mse_before": fit["mse_before"], "vf_mse_after": fit["mse_after"],
                      "sample_time": round(batch.wall_time, 4),
                      "update_time": round(update_time, 4)})
+
+    def _stage_passed(self, stage: int, own_success: float) -> None:
+        """Keep the policy after the iteration whose batch passed a curriculum stage
+        (``phases/SSSS.npz`` + ``.json``):
+        a stage's policy can be replayed from that stage's start states, and a run can be
+        forked from any stage it passed, not only from its last checkpoint."""
+        if self.run is None or self.curriculum is None:
+            return
+        s = self.s
+        assert self.policy is not None
+        self.run.write_phase(stage, {"curriculum_stage": stage,
+                                     "curriculum_start": self.curriculum.describe(stage),
+                                     "passed_at_k": int(s["k"]) - 1,
+                                     "stage_success_rate": own_success,
+                                     **{k: s[k] for k in _COUNTERS}}, self.policy)
 
     def finished(self) -> str | None:
         s, cfg = self.s, self.cfg
@@ -447,7 +469,7 @@ def _check_resume(run: RunDir, cfg: ExpertConfig, demos_sha: str) -> None:
         raise ValueError(f"{run.path} holds a different run (not a herd expert run)")
     run.check_matches(cfg.to_json(), ("task", "robot"))
     asked = _resolved(cfg)
-    diff = [k for k in asked if k not in RUNTIME_FIELDS and saved.get(k) != asked[k]]
+    diff = ExpertConfig.changed_settings(saved, asked, RUNTIME_FIELDS)
     if diff:
         raise ValueError(f"{run.path}: cannot resume with different settings ({', '.join(diff)}); "
                          f"only {', '.join(RUNTIME_FIELDS)} may change")
@@ -651,6 +673,7 @@ def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
     curriculum = ReverseCurriculum(states, reset_hand_q,
                                    stage_frames=cfg.curriculum_stage_frames,
                                    bridge_stages=cfg.curriculum_bridge_stages,
-                                   replay=cfg.curriculum_replay, end_frame=last_goal)
+                                   replay=cfg.curriculum_replay, end_frame=last_goal,
+                                   replay_recent=cfg.curriculum_replay_recent)
     return _run_loop(cfg, task_id, run_dir, checkpoint, demo_obs, demo_act, curriculum,
                      progress, sampler_factory)

@@ -545,7 +545,7 @@ def _check_resume(run: RunDir, cfg: TransferConfig) -> None:
     run.check_matches(asked, ("task", "robot", "method"))
     saved = run.config()
     saved.pop("alpha_dim", None)
-    diff = [k for k in asked if k not in RUNTIME_FIELDS and saved.get(k) != asked[k]]
+    diff = TransferConfig.changed_settings(saved, asked, RUNTIME_FIELDS)
     if diff:
         raise ValueError(f"{run.path}: cannot resume with different settings ({', '.join(diff)}); "
                          f"only {', '.join(RUNTIME_FIELDS)} may change")

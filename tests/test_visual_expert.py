@@ -71,6 +71,16 @@ def test_run_keeps_its_states_and_walks_back(tmp_path):
     # evaluations only from the task's own reset, i.e. once the curriculum got there
     assert [r["success_rate"] is not None for r in dapg] == [False] * 4 + [True] * 2
     assert res.success_rate == 1.0 and res.train_iters == 6
+    # each passed stage keeps the policy after the iteration that passed it
+    from herd_core.policy import GaussianMLPPolicy
+    from herd_core.runs import RunDir
+
+    phases = RunDir.open(tmp_path / "run").phases()
+    assert [p["curriculum_stage"] for p in phases] == [0, 1, 2, 3]
+    assert [p["passed_at_k"] for p in phases] == [0, 1, 2, 3]
+    assert [p["sim_episodes"] for p in phases] == [dapg[k]["sim_episodes"] for k in range(4)]
+    passed = GaussianMLPPolicy.load(tmp_path / "run" / "phases" / "0002.npz")
+    assert passed.obs_dim == res.policy.obs_dim
 
 
 @pytest.mark.usefixtures("_no_hold")
@@ -82,6 +92,22 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     for a, b in zip(full.policy.weights, resumed.policy.weights, strict=True):
         np.testing.assert_array_equal(a, b)
     assert full.sim_episodes == resumed.sim_episodes
+
+
+@pytest.mark.usefixtures("_no_hold")
+def test_resume_a_run_from_before_a_setting_existed(tmp_path):
+    demo = _synthetic_demo(tmp_path / "demo.npz")
+    full = train_expert(_cfg(demo), tmp_path / "full")
+    train_expert(_cfg(demo, iters=2), tmp_path / "old")
+    config = tmp_path / "old" / "config.json"
+    saved = json.loads(config.read_text())
+    del saved["curriculum_replay_recent"]          # as a run started before it was added
+    config.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="curriculum_replay_recent"):
+        train_expert(_cfg(demo, curriculum_replay_recent=3), tmp_path / "old", resume=True)
+    resumed = train_expert(_cfg(demo), tmp_path / "old", resume=True)
+    for a, b in zip(full.policy.weights, resumed.policy.weights, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_bad_visual_inputs(tmp_path):

@@ -205,6 +205,36 @@ def test_reverse_curriculum_stages():
         ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), end_frame=t)
 
 
+def test_replay_near_the_window():
+    t = 25
+    states = DemoStates(hand_qpos=np.arange(t)[:, None] * np.ones((t, 30)),
+                        hand_qvel=np.ones((t, 30)), object_pose=np.tile(_pose([0, 0, 0.1]), (t, 1)),
+                        object_vel=np.zeros((t, 6)))
+    c = ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), stage_frames=2, bridge_stages=1,
+                          replay=0.5, replay_recent=3)
+    rng = np.random.default_rng(0)
+    assert c.window(5) == (13, 14)
+    starts, own = c.starts(5, rng, 400)
+    replayed = np.array([int(s["hand_qpos"][0]) for s in np.array(starts)[~own]])
+    assert replayed.size == 200
+    # half from the 3 frames right after the window, half uniform over all 10 passed frames
+    assert set(replayed[:100]) == {15, 16, 17} and set(replayed[100:]) == set(range(15, 25))
+    near = np.isin(replayed, [15, 16, 17]).mean()
+    assert 0.55 < near < 0.75                           # 0.5 + 0.5 * 3/10 expected
+    # at the bridge, "right after" is the demonstration's start
+    starts, own = c.starts(c.demo_stages, rng, 40)
+    assert {int(s["hand_qpos"][0]) for s in np.array(starts)[~own][:10]} <= {0, 1, 2}
+    # without it, the replay is uniform, drawn as before the setting existed (runs started
+    # then resume to the same episodes)
+    plain = ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), stage_frames=2, replay=0.5)
+    a, _ = plain.starts(5, np.random.default_rng(1), 40)
+    expect = np.random.default_rng(1)
+    drawn = np.concatenate([expect.integers(13, 15, size=20), expect.integers(15, 25, size=20)])
+    assert [int(s["hand_qpos"][0]) for s in a] == drawn.tolist()
+    with pytest.raises(ValueError, match="replay_recent"):
+        ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), replay_recent=-1)
+
+
 @needs_data
 def test_alpha0_of_each_assembly_is_the_hand_alone():
     """Same scene randomisation and observation on the hand alone and at α = 0 of both
