@@ -235,6 +235,27 @@ def test_replay_near_the_window():
         ReverseCurriculum(states, reset_hand_qpos=np.zeros(30), replay_recent=-1)
 
 
+def test_grip_needs_two_bodies_pushing_from_opposing_sides():
+    from herd_core.tasks.ycb import grips
+
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    # thumb and finger on opposite sides: a grip
+    assert grips(np.array([3, 7]), np.stack([x, -x]))
+    # two fingers side by side, on the same face: touching, not gripping
+    assert not grips(np.array([3, 7]), np.stack([x, x]))
+    # at right angles (a corner) or 119 degrees: not opposed enough; 121 degrees is
+    def at(degrees):
+        return np.array([np.cos(np.radians(degrees)), np.sin(np.radians(degrees)), 0.0])
+
+    assert not grips(np.array([3, 7]), np.stack([x, y]))
+    assert not grips(np.array([3, 7]), np.stack([x, at(119)]))
+    assert grips(np.array([3, 7]), np.stack([x, at(121)]))
+    # opposed contacts on one body (a finger pinching an edge with itself) do not count
+    assert not grips(np.array([3, 3]), np.stack([x, -x]))
+    assert not grips(np.array([3, 3, 7]), np.stack([x, -x, y]))
+    assert grips(np.array([3, 3, 7]), np.stack([x, y, -x]))
+
+
 @needs_data
 def test_alpha0_of_each_assembly_is_the_hand_alone():
     """Same scene randomisation and observation on the hand alone and at α = 0 of both

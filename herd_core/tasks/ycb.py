@@ -21,13 +21,20 @@ model caches carry it as they carry ``door``).
 Success: the object's origin within ``TARGET_TOLERANCE`` = 0.1 m of the target (Relocate's own
 threshold; the mustard bottle is 19 cm tall) *while the robot holds it*, with the Hand
 Manipulation Suite episode rule (more than 25 successful steps of 200). Sparse reward +10 / -0.1
-as every task. Held means touching at least ``HOLD_BODIES`` = 2 distinct bodies of the robot
-(thumb and a finger, palm and a finger, or the two pads of a gripper), so the test is the same
-for the hand and for every evolved robot. Why: the demonstrations set the object down on the
-table, so without it the target can be reached by striking the object so that it slides or
-tumbles there; a reverse-curriculum run on the mustard bottle learned exactly that (the bottle
-thrown over 35 cm and lying at the target, the palm 0.6 m away), which is not the paper's
-"grasping and then moving the object" (§5.2).
+as every task. Held means gripped: the object touches at least ``HOLD_BODIES`` = 2 distinct
+bodies of the robot, and two of those contacts, on different bodies, push on it from opposing
+sides (their contact normals at least 120° apart: ``HOLD_OPPOSITION`` = cos 120°); thumb against
+a finger, palm against fingers, or the two pads of a gripper, so the test is the same for the
+hand and for every evolved robot. Why:
+
+* without a hold, the demonstrations setting the object down on the table let the target be
+  reached by striking the object so that it slides or tumbles there; a reverse-curriculum run
+  on the mustard bottle learned exactly that (the bottle thrown over 35 cm, the palm 0.6 m
+  away), which is not the paper's "grasping and then moving the object" (§5.2);
+* touching alone is not a grip either: the next run learned to flick the bottle up (no contact
+  at all at its highest point) and then to touch it with three fingers from one side while it
+  lay at the target; all 153 "held" success steps of its policy from demo frame 74 had no
+  opposing pair of contacts (the largest angle between two contact normals was under 120°).
 
 Reset: the object's start position is jittered by up to ``START_JITTER`` = 1 cm in x and y (so
 that 100 evaluation episodes are 100 different episodes, not one); everything else is the
@@ -52,6 +59,7 @@ from herd_core.tasks.ycb_objects import YCB_OBJECTS, add_object_geoms, object_me
 
 TARGET_TOLERANCE = 0.1   # m, object origin to target
 HOLD_BODIES = 2          # distinct robot bodies the object must touch to count as held
+HOLD_OPPOSITION = -0.5   # cos of the least angle between two gripping contacts' normals (120°)
 START_JITTER = 0.01      # m, uniform in x and y
 PREFIX = "ycb:"
 OBJECT_JOINTS = ("OBJTx", "OBJTy", "OBJTz", "OBJRx", "OBJRy", "OBJRz")
@@ -74,6 +82,18 @@ def parse_ycb_task(name: str) -> tuple[str, Path | None]:
     if not path.is_file():
         raise ValueError(f"task {name!r}: demonstration file {path} does not exist")
     return obj, path
+
+
+def grips(bodies: np.ndarray, normals: np.ndarray, min_bodies: int = HOLD_BODIES,
+          opposition: float = HOLD_OPPOSITION) -> bool:
+    """Whether contacts on robot ``bodies`` (n,) with outward unit ``normals`` (n, 3) of the
+    object grip it: ``min_bodies`` distinct bodies, and two contacts on different bodies whose
+    normals have a dot product of at most ``opposition``."""
+    bodies = np.asarray(bodies)
+    if np.unique(bodies).size < min_bodies:
+        return False
+    dots = normals @ normals.T
+    return bool(((dots <= opposition) & (bodies[:, None] != bodies[None, :])).any())
 
 
 class YcbTask(RelocateTask):
@@ -171,14 +191,19 @@ class YcbTask(RelocateTask):
 
     # -- reward ------------------------------------------------------------------------------------------
     def held(self, data: mujoco.MjData) -> bool:
-        """Whether the object touches at least HOLD_BODIES distinct robot bodies now."""
+        """Whether the robot grips the object now (see the module docstring)."""
         if data.ncon == 0:
             return False
         bodies = self._geom_body[data.contact.geom]          # (ncon, 2)
-        on_object = bodies == self.obj_body
-        other = np.where(on_object[:, 0], bodies[:, 1], bodies[:, 0])
-        touching = other[on_object.any(axis=1) & self._robot_body[other]]
-        return np.unique(touching).size >= HOLD_BODIES
+        first = bodies[:, 0] == self.obj_body
+        other = np.where(first, bodies[:, 1], bodies[:, 0])
+        mine = (first | (bodies[:, 1] == self.obj_body)) & self._robot_body[other]
+        if not mine.any():
+            return False
+        # MuJoCo's contact normal points from geom1 to geom2: outward from the object when
+        # the object is geom1
+        normals = data.contact.frame[mine, :3] * np.where(first[mine], 1.0, -1.0)[:, None]
+        return grips(other[mine], normals)
 
     def evaluate(self, model, data):
         obj, palm, target, dist = self.positions(data)
@@ -191,5 +216,5 @@ class YcbTask(RelocateTask):
         return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
 
 
-__all__ = ["HOLD_BODIES", "OBJECT_JOINTS", "START_JITTER", "TARGET_TOLERANCE", "YCB_OBJECTS", "YcbTask",
-           "is_ycb_task", "parse_ycb_task"]
+__all__ = ["HOLD_BODIES", "HOLD_OPPOSITION", "OBJECT_JOINTS", "START_JITTER", "TARGET_TOLERANCE",
+           "YCB_OBJECTS", "YcbTask", "grips", "is_ycb_task", "parse_ycb_task"]
