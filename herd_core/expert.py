@@ -66,7 +66,7 @@ from herd_core.dapg import BCConfig, DAPGWeights, demo_arrays
 from herd_core.demos.glove import GloveDemo, load_glove_demos
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.rl.gae import batch_targets
-from herd_core.runs import RunDir, atomic_save_policy, rng_from_state, rng_state
+from herd_core.runs import RunDir, atomic_save_policy, atomic_write_json, rng_from_state, rng_state
 from herd_core.sampler import HORIZON, REWARDS, Batch
 from herd_core.tasks.ycb import is_ycb_task, parse_ycb_task
 
@@ -107,6 +107,8 @@ class ExpertConfig(JsonConfig):
     demos: str = ""                  # demonstration pickle (Hand Manipulation Suite format)
     visual_demo: str = ""            # or: a visual demonstration (DexYCB / DexMV folder, or
                                      # its retargeted .npz) for a ycb:<object> task
+    grip_trials: int = 0             # > 0: refine the retargeted grasp by simulation with this
+                                     # many candidates per frame (herd_core.demos.grip)
     seed: int = 0
     # -- behaviour cloning (hand_dapg bc_*) --
     bc_epochs: int = 5
@@ -171,6 +173,9 @@ class ExpertConfig(JsonConfig):
         need(0 < self.curriculum_advance <= 1, "curriculum_advance must lie in (0, 1]")
         need(0 <= self.curriculum_replay < 1, "curriculum_replay must lie in [0, 1)")
         need(self.curriculum_replay_recent >= 0, "curriculum_replay_recent must be >= 0")
+        need(self.grip_trials >= 0, "grip_trials must be >= 0")
+        need(self.grip_trials == 0 or bool(self.visual_demo),
+             "grip_trials refines a visual demonstration's grasp; give visual_demo")
         need(self.reward in EXPERT_REWARDS,
              f"unknown reward {self.reward!r}; valid: {', '.join(EXPERT_REWARDS)}")
         need(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
@@ -573,6 +578,7 @@ def _run_loop(cfg: ExpertConfig, task_id: str, run_dir: RunDir | None, checkpoin
 
 # -- visual demonstrations -------------------------------------------------------------------
 RETARGET_FILE = "retarget.npz"
+GRIP_FILE = "grip.npz"           # the retargeted demonstration with its grasp refined
 
 
 def _tree_sha256(path: Path) -> str:
@@ -619,6 +625,25 @@ def _retargeted(demo, folder: Path) -> Path:
     return out
 
 
+def _gripped(retarget_path: Path, folder: Path, trials: int) -> Path:
+    """``folder/grip.npz`` (and its report, ``grip.json``): the retargeted demonstration with
+    its grasp refined by :func:`herd_core.demos.grip.refine_grip`; written once."""
+    from herd_core.demos.grip import GripConfig, refine_grip
+
+    out = folder / GRIP_FILE
+    if out.is_file():
+        return out
+    refined, report = refine_grip(retarget_path, GripConfig(trials=trials))
+    atomic_write_json(folder / "grip.json", {
+        "summary": report.summary(), "first_frame": report.first_frame,
+        "lift_off": report.lift_off, "gripped_steps": report.gripped_steps.tolist(),
+        "correction": report.correction.round(6).tolist()})
+    tmp = folder / (GRIP_FILE + ".tmp.npz")
+    refined.save(tmp)
+    tmp.replace(out)
+    return out
+
+
 def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
                        ) -> tuple[DemoStates, np.ndarray, np.ndarray, np.ndarray, int | None]:
     """What a run learns from a retargeted demonstration: its states, the (observation,
@@ -632,7 +657,9 @@ def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
     where the joint is driven, and without the penalty the fingers are where the human's are,
     inside the object while it is grasped. A servo holding a finger on the object's surface
     exerts no force, so targets on the surface (the penalised states themselves) cannot hold
-    anything; targets inside it squeeze, as the human's grasp did."""
+    anything; targets inside it squeeze, as the human's grasp did. A demonstration whose
+    grasp was refined by simulation (:mod:`herd_core.demos.grip`) carries its own targets,
+    the ones that held the object there, and those are used instead."""
     from herd_core.demos.retarget import RetargetResult
     from herd_core.env import make_env
 
@@ -647,7 +674,7 @@ def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
             if env.task.evaluate(env.model, env.data).success:
                 goals.append(t)
         obs = np.stack(observed[:-1])     # the last frame has no next frame to act toward
-        act = np.clip(env.action_for_targets(r.hand_qpos_without_penalty[1:]), -1.0, 1.0)
+        act = np.clip(env.action_for_targets(r.targets[1:]), -1.0, 1.0)
         env.reset(seed=0)
         reset_hand_q = env.hand_qpos()
     finally:
@@ -668,8 +695,11 @@ def _train_visual(cfg: ExpertConfig, out_dir, resume, progress, sampler_factory,
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="herd-visual-")))
     retarget_path = _retargeted(demo, folder)
     task_id = f"{cfg.task}@{retarget_path.resolve()}"
+    # the object's trajectory, hence the task, is the same in both files
+    states_path = (_gripped(retarget_path, folder, cfg.grip_trials) if cfg.grip_trials > 0
+                   else retarget_path)
     states, demo_obs, demo_act, reset_hand_q, last_goal = visual_demo_inputs(
-        task_id, cfg.robot, retarget_path)
+        task_id, cfg.robot, states_path)
     curriculum = ReverseCurriculum(states, reset_hand_q,
                                    stage_frames=cfg.curriculum_stage_frames,
                                    bridge_stages=cfg.curriculum_bridge_stages,

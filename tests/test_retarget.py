@@ -170,6 +170,14 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
             np.testing.assert_array_equal(getattr(back, field.name), value)
     with np.load(path, allow_pickle=False) as f:  # what YcbTask reads
         assert str(f["object_name"]) == "006_mustard_bottle" and f["object_pose"].shape == (4, 7)
+    # without its own targets, a demonstration's targets are the unpenalised IK; with them
+    # (a refined grasp), those
+    assert back.hand_targets is None
+    np.testing.assert_array_equal(back.targets, result.hand_qpos_without_penalty)
+    targets = np.arange(4 * 30, dtype=float).reshape(4, 30)
+    with_targets = dataclasses.replace(result, hand_targets=targets)
+    again = RetargetResult.load(with_targets.save(tmp_path / "refined.npz"))
+    np.testing.assert_array_equal(again.targets, targets)
 
 
 def _write(path: Path, **changes: object) -> Path:
@@ -192,6 +200,8 @@ def _write(path: Path, **changes: object) -> Path:
     ({"joint_names": np.array(JOINT_NAMES[::-1])}, "differ from the ADROIT gym order"),
     ({"fps": np.array(-1.0)}, "fps must be a positive number"),
     ({"object_pose": np.array([{"evil": 1}] * 4, dtype=object)}, "Object arrays cannot be"),
+    ({"hand_targets": np.zeros((3, 30))}, r"hand_targets has shape \(3, 30\), expected \(T, 30\)"),
+    ({"hand_targets": np.full((4, 30), np.inf)}, "hand_targets contains NaN or inf"),
 ])
 def test_bad_files_are_rejected(tmp_path: Path, changes: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):

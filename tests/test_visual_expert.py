@@ -110,6 +110,24 @@ def test_resume_a_run_from_before_a_setting_existed(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.usefixtures("_no_hold")
+def test_run_with_grip_refinement_keeps_the_refined_states(tmp_path, lifted_demo):
+    from herd_core.demos.retarget import RetargetResult
+
+    demo = lifted_demo
+    train_expert(_cfg(demo, iters=1, grip_trials=1), tmp_path / "run")
+    refined = RetargetResult.load(tmp_path / "run" / "grip.npz")
+    report = json.loads((tmp_path / "run" / "grip.json").read_text())
+    assert refined.hand_targets is not None and report["first_frame"] == 0  # 5 frames lead
+    assert len(report["gripped_steps"]) == refined.length == 8
+    # a demonstration without a lift has no grasp to refine: refused, with the reason
+    flat = _synthetic_demo(tmp_path / "flat.npz")
+    with pytest.raises(ValueError, match="never rises"):
+        train_expert(_cfg(flat, grip_trials=1), tmp_path / "flat")
+    with pytest.raises(ValueError, match="grip_trials"):
+        ExpertConfig(task="door", demos="x.pickle", grip_trials=1)
+
+
 def test_bad_visual_inputs(tmp_path):
     demo = _synthetic_demo(tmp_path / "demo.npz")
     with pytest.raises(ValueError, match="ycb:<object>"):

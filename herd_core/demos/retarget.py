@@ -206,6 +206,7 @@ _ARRAYS: dict[str, tuple[str, ...]] = {
     "penetration_cm3": ("T",), "penetration_cm3_without_penalty": ("T",),
     "keypoint_error_mm_without_penalty": ("T",), "hand_qpos_without_penalty": ("T", "30"),
 }
+_OPTIONAL: dict[str, tuple[str, ...]] = {"hand_targets": ("T", "30")}
 
 
 @dataclass(frozen=True)
@@ -226,15 +227,25 @@ class RetargetResult:
     object_name: str
     fps: float
     joint_names: tuple[str, ...] = JOINT_NAMES
+    hand_targets: np.ndarray | None = None  # (T, 30) joint targets that hold each frame's
+    # grasp, when a step after the IK chose them (herd_core.demos.grip); None: the IK's own
 
     @property
     def length(self) -> int:
         return int(self.hand_qpos.shape[0])
 
+    @property
+    def targets(self) -> np.ndarray:
+        """The position targets of each frame's hand: ``hand_targets`` if set, else the
+        unpenalised IK solution (the human's fingers, inside the object while grasping)."""
+        return self.hand_qpos_without_penalty if self.hand_targets is None else self.hand_targets
+
     def save(self, path: str | Path) -> Path:
         """Write an ``.npz`` (no pickles); returns the path written."""
         path = Path(path)
         arrays: dict[str, Any] = {k: np.asarray(getattr(self, k), np.float64) for k in _ARRAYS}
+        if self.hand_targets is not None:
+            arrays["hand_targets"] = np.asarray(self.hand_targets, np.float64)
         np.savez(path, **arrays, object_name=np.array(self.object_name),
                  fps=np.array(float(self.fps)), joint_names=np.array(self.joint_names))
         return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
@@ -259,21 +270,21 @@ class RetargetResult:
                 raise ValueError(f"{path}: not a retargeted demonstration: lacks {missing}")
             try:
                 arrays = {k: np.asarray(f[k]) for k in (*_ARRAYS, "object_name", "fps",
-                                                         "joint_names")}
+                                                         "joint_names", *_OPTIONAL)
+                          if k in f.files}
             except broken as e:  # object arrays (they need pickle) or a damaged archive
                 raise ValueError(f"{path}: {e}") from e
         return cls._validated(arrays, str(path))
 
     @classmethod
     def _validated(cls, a: dict[str, np.ndarray], where: str) -> RetargetResult:
-        for k in _ARRAYS:
-            if a[k].dtype.kind not in "fiu":
-                raise ValueError(f"{where}: {k} has dtype {a[k].dtype}, expected numbers")
         length = a["hand_qpos"].shape[0] if a["hand_qpos"].ndim == 2 else -1
         if length < 1:
             raise ValueError(f"{where}: hand_qpos has shape {a['hand_qpos'].shape}, "
                              "expected (T >= 1, 30)")
-        for k, spelled in _ARRAYS.items():
+        for k, spelled in (*_ARRAYS.items(), *((k, v) for k, v in _OPTIONAL.items() if k in a)):
+            if a[k].dtype.kind not in "fiu":
+                raise ValueError(f"{where}: {k} has dtype {a[k].dtype}, expected numbers")
             shape = tuple(length if s == "T" else int(s) for s in spelled)
             if a[k].shape != shape:
                 raise ValueError(f"{where}: {k} has shape {a[k].shape}, expected "
@@ -298,7 +309,9 @@ class RetargetResult:
         if fps.shape != () or fps.dtype.kind not in "fiu" or not float(fps) > 0:
             raise ValueError(f"{where}: fps must be a positive number, got {fps!r}")
         return cls(**{k: np.array(a[k], np.float64) for k in _ARRAYS},
-                   object_name=str(a["object_name"]), fps=float(fps), joint_names=names)
+                   object_name=str(a["object_name"]), fps=float(fps), joint_names=names,
+                   hand_targets=(np.array(a["hand_targets"], np.float64)
+                                 if "hand_targets" in a else None))
 
 
 # -- the hand ----------------------------------------------------------------------------------

@@ -1,0 +1,253 @@
+"""Grip refinement: turn a retargeted demonstration's grasp into one the simulated hand holds.
+
+Why. :mod:`herd_core.demos.retarget` matches the ADROIT fingertips and knuckles to the human's
+and pushes the hand out of the object; it says nothing about whether the rigid, larger ADROIT
+hand *grips* there. On the DexMV mustard sample it does not: from every frame of the carry
+(80–111), closing every finger fully with the bottle pinned in place leaves no pair of
+opposing contacts (:func:`herd_core.tasks.ycb.grips`), and once released the bottle falls
+within 0.1–0.3 s; the retargeted squeeze targets even push it down (the contact forces on it
+sum to 13–18 N downward at frame 90: the fingers sit on its tapering shoulder). Yet the grasp
+is close: at frame 90, 5 of 60 random corrections of the arm pose within 4 cm and 0.4 rad
+grip the bottle for all of a 0.6 s hold. A reverse curriculum (:mod:`herd_core.curriculum`)
+needs demonstration states that are grasps, since its first stages start there.
+
+Method (deterministic given ``seed``), on the ADROIT hand in the task's scene:
+
+1. The grasp segment runs from ``lead_frames`` before lift-off (the first frame where the
+   object is ``lift`` m above its start height) to the last frame: the robot keeps its grip
+   to the end, where the task's success is judged, even where the human let go.
+2. Frame by frame along the segment, candidates are the previous frame's correction plus a
+   uniform draw from ``step_box`` (the segment's first frame: zero plus ``first_box``,
+   ``first_trials`` of them). A correction is added to the six arm joints (slides in m,
+   rotations in rad). Each candidate is simulated: the hand at rest at the corrected pose,
+   the object pinned at the frame's pose for ``settle_steps`` while the fingers servo to the
+   *closure targets* (flexion joints of the four fingers at their upper limits; the thumb at
+   the IK pose plus ``thumb_squeeze`` times the penetration penalty's push-out, i.e. toward
+   the human's thumb inside the object), then released for ``hold_steps``. Its score is the
+   number of gripped steps of the hold, minus ``drop_cost`` per metre the object fell, minus
+   ``change_cost`` per unit of change from the previous correction (1 cm or 0.1 rad = 1).
+3. The frame's refined state is the hand at the end of the settle (fingers on the object,
+   at rest) with the object at the frame's pose; its targets are the corrected arm pose and
+   the closure targets. A frame where no candidate grips keeps the previous correction and
+   is reported as not gripped.
+4. Before the segment, the first correction is blended in linearly over ``ramp_frames``
+   frames (states and targets), so that the approach leads into the grasp.
+
+The result is a :class:`RetargetResult` with the refined ``hand_qpos`` (velocities by finite
+differences at the demo's fps) and ``hand_targets``; the object's trajectory is unchanged, so
+task names ``ycb:<object>@FILE`` of the IK result and of the refined one are the same task.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from herd_core.demos.retarget import JOINT_NAMES, RetargetResult
+
+ARM = slice(0, 6)          # ARTx, ARTy, ARTz, ARRx, ARRy, ARRz in gym order
+_UNIT = np.array([0.01, 0.01, 0.01, 0.1, 0.1, 0.1])   # what counts as 1 in change_cost
+
+
+@dataclass(frozen=True)
+class GripConfig:
+    trials: int = 60                 # candidates per frame after the first
+    first_trials: int = 400          # candidates at the segment's first frame
+    first_box: tuple[float, float] = (0.04, 0.4)    # (m, rad) half-widths of the first search
+    step_box: tuple[float, float] = (0.01, 0.1)     # (m, rad) half-widths frame to frame
+    settle_steps: int = 30           # env steps with the object pinned while the hand closes
+    hold_steps: int = 60             # env steps after release that test the grip
+    thumb_squeeze: float = 2.0
+    lead_frames: int = 5
+    lift: float = 0.01               # m above the start height that marks lift-off
+    ramp_frames: int = 10
+    drop_cost: float = 100.0         # score per m the object fell during the hold
+    change_cost: float = 1.0         # score per unit of correction change (see _UNIT)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        counts = ("trials", "first_trials", "settle_steps", "hold_steps")
+        for name in counts:
+            if getattr(self, name) < 1:
+                raise ValueError(f"GripConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lead_frames", "ramp_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"GripConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("first_box", "step_box"):
+            box = getattr(self, name)
+            if len(box) != 2 or min(box) < 0:
+                raise ValueError(f"GripConfig.{name} must be two half-widths >= 0, got {box}")
+        if not self.lift > 0:
+            raise ValueError(f"GripConfig.lift must be > 0, got {self.lift}")
+
+
+@dataclass(frozen=True)
+class GripReport:
+    first_frame: int               # the grasp segment's first frame
+    lift_off: int
+    correction: np.ndarray         # (T, 6) added to the arm joints (ramp and segment)
+    gripped_steps: np.ndarray      # (T,) of the hold test, -1 outside the segment
+    drop: np.ndarray               # (T,) m the object fell during it, nan outside the segment
+
+    def summary(self) -> str:
+        seg = self.gripped_steps[self.first_frame:]
+        held = int((seg > 0).sum())
+        full = int((seg == seg.max()).sum()) if seg.size else 0
+        shift = np.abs(self.correction[self.first_frame:])
+        return (f"grasp segment: frames {self.first_frame}-{len(self.gripped_steps) - 1} "
+                f"(lift-off at {self.lift_off}); gripped after release on {held} of {seg.size} "
+                f"frames ({full} for the whole hold); median gripped steps "
+                f"{float(np.median(seg)):.0f}; arm correction up to "
+                f"{1000 * shift[:, :3].max():.0f} mm and {shift[:, 3:].max():.2f} rad")
+
+
+def grasp_segment(object_z: np.ndarray, lead_frames: int, lift: float) -> tuple[int, int]:
+    """(first frame of the grasp segment, lift-off frame) of an object height trajectory."""
+    z = np.asarray(object_z, float)
+    above = np.flatnonzero(z > z[0] + lift)
+    if above.size == 0:
+        raise ValueError(f"the object never rises {lift} m above its start height: the "
+                         "demonstration has no lift, so there is no grasp to refine")
+    lift_off = int(above[0])
+    return max(0, lift_off - lead_frames), lift_off
+
+
+class _Trials:
+    """Simulates candidate corrections at one frame (one env, reset for every trial)."""
+
+    def __init__(self, retarget_path: Path, result: RetargetResult, config: GripConfig) -> None:
+        from herd_core.env import make_env
+
+        self.result, self.config = result, config
+        self.env = make_env(f"ycb:{result.object_name}@{retarget_path}", "adroit", seed=0)
+        m = self.env.model
+        if m.nu != len(JOINT_NAMES):
+            raise ValueError(f"expected the ADROIT hand's {len(JOINT_NAMES)} actuators, "
+                             f"the scene has {m.nu}")
+        names = list(JOINT_NAMES)
+        self.flex = np.array([i for i, n in enumerate(names)
+                              if n[:2] in ("FF", "MF", "RF", "LF") and n[-1] in "012"])
+        self.thumb = np.array([i for i, n in enumerate(names) if n.startswith("TH")])
+        self.upper = m.actuator_ctrlrange[:, 1].copy()   # gym order, as the joints
+
+    def closure_targets(self, t: int, q: np.ndarray) -> np.ndarray:
+        r = self.result
+        target = q.copy()
+        target[self.flex] = self.upper[self.flex]
+        push_out = r.hand_qpos_without_penalty[t, self.thumb] - r.hand_qpos[t, self.thumb]
+        target[self.thumb] = q[self.thumb] + self.config.thumb_squeeze * push_out
+        return target
+
+    def run(self, t: int, correction: np.ndarray) -> tuple[float, int, float, np.ndarray, np.ndarray]:
+        """(score without the change cost, gripped steps, drop, settled hand qpos, targets)."""
+        env, r, cfg = self.env, self.result, self.config
+        task, m, d = env.task, env.model, env.data
+        q = r.hand_qpos[t].copy()
+        q[ARM] += correction
+        pose = r.object_pose[t]
+        env.reset(seed=0, options={"start": {"hand_qpos": q, "hand_qvel": np.zeros_like(q),
+                                             "object_pose": pose, "object_vel": np.zeros(6)}})
+        target = self.closure_targets(t, q)
+        action = env.action_for_targets(target)
+        for _ in range(cfg.settle_steps):
+            env.step(action)
+            task.set_object_state(m, d, pose, None)
+            mujoco.mj_forward(m, d)
+        settled = env.hand_qpos()
+        gripped, lowest = 0, float(pose[2])
+        if task.held(d):
+            for _ in range(cfg.hold_steps):
+                env.step(action)
+                gripped += bool(task.held(d))
+                lowest = min(lowest, float(task.positions(d)[0][2]))
+        drop = float(pose[2]) - lowest
+        return gripped - cfg.drop_cost * drop, gripped, drop, settled, target
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
+                progress=None) -> tuple[RetargetResult, GripReport]:
+    """The demonstration in ``retarget_path`` with its grasp refined (see the module doc)."""
+    path = Path(retarget_path).resolve()
+    r = RetargetResult.load(path)
+    first, lift_off = grasp_segment(r.object_pose[:, 2], config.lead_frames, config.lift)
+    n = r.length
+    rng = np.random.default_rng(config.seed)
+    qpos, targets = r.hand_qpos.copy(), r.targets.copy()
+    correction = np.zeros((n, 6))
+    gripped = np.full(n, -1, dtype=int)
+    drop = np.full(n, np.nan)
+    trials = _Trials(path, r, config)
+    try:
+        prev = np.zeros(6)
+        for t in range(first, n):
+            start = t == first
+            box = np.array(config.first_box if start else config.step_box)
+            half = np.repeat(box, 3)
+            count = config.first_trials if start else config.trials
+            candidates = [prev] + [prev + rng.uniform(-half, half) for _ in range(count - 1)]
+            best = None
+            for c in candidates:
+                score, steps, fell, settled, target = trials.run(t, c)
+                score -= config.change_cost * float(np.abs((c - prev) / _UNIT).sum())
+                if steps > 0 and (best is None or score > best[0]):
+                    best = (score, c, steps, fell, settled, target)
+            if best is None:     # nothing grips here: keep going with the previous correction
+                _, steps, fell, settled, target = trials.run(t, prev)
+                best = (0.0, prev, steps, fell, settled, target)
+            _, prev, gripped[t], drop[t], qpos[t], targets[t] = best
+            correction[t] = prev
+            if progress is not None:
+                progress(t, first, n, int(gripped[t]))
+    finally:
+        trials.close()
+    # blend the first correction in over the approach
+    for k in range(1, config.ramp_frames + 1):
+        t = first - k
+        if t < 0:
+            break
+        w = 1.0 - k / (config.ramp_frames + 1)
+        correction[t] = w * correction[first]
+        qpos[t, ARM] += correction[t]
+        targets[t, ARM] += correction[t]
+    qvel = np.gradient(qpos, 1.0 / r.fps, axis=0) if n > 1 else np.zeros_like(qpos)
+    refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, hand_targets=targets)
+    return refined, GripReport(first_frame=first, lift_off=lift_off, correction=correction,
+                               gripped_steps=gripped, drop=drop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m herd_core.demos.grip",
+                                description="refine a retargeted demonstration's grasp by "
+                                "simulation (prints the report)")
+    p.add_argument("--demo", type=Path, required=True, help="retarget.npz (RetargetResult)")
+    p.add_argument("--out", type=Path, required=True, help="where to write the refined .npz")
+    p.add_argument("--trials", type=int, default=GripConfig.trials)
+    p.add_argument("--first-trials", type=int, default=GripConfig.first_trials)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if not args.demo.is_file():
+        p.error(f"demonstration not found: {args.demo}")
+    cfg = GripConfig(trials=args.trials, first_trials=args.first_trials, seed=args.seed)
+
+    def progress(t: int, first: int, n: int, steps: int) -> None:
+        print(f"frame {t} ({t - first + 1}/{n - first}): gripped {steps} steps", flush=True)
+
+    refined, report = refine_grip(args.demo, cfg, progress)
+    refined.save(args.out)
+    print(report.summary())
+    return 0
+
+
+__all__ = ["GripConfig", "GripReport", "grasp_segment", "main", "refine_grip"]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,54 @@
+"""Grip refinement of a retargeted demonstration (``herd_core.demos.grip``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from herd_core.assets import shared_data_dir
+from herd_core.demos.grip import GripConfig, grasp_segment, refine_grip
+from herd_core.demos.retarget import RetargetResult
+
+
+def test_grasp_segment_starts_before_lift_off():
+    z = np.array([0.08, 0.081, 0.079, 0.085, 0.095, 0.12, 0.2])
+    assert grasp_segment(z, lead_frames=2, lift=0.01) == (2, 4)
+    assert grasp_segment(z, lead_frames=9, lift=0.01) == (0, 4)
+    with pytest.raises(ValueError, match="never rises"):
+        grasp_segment(np.full(5, 0.08), lead_frames=2, lift=0.01)
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("trials", 0), ("settle_steps", 0), ("ramp_frames", -1), ("first_box", (0.1,)),
+    ("step_box", (-0.01, 0.1)), ("lift", 0.0)])
+def test_config_is_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        GripConfig(**{field: value})
+
+
+@pytest.mark.skipif(shared_data_dir() is None,
+                    reason="the YCB meshes are third-party reference data (../shared/data or "
+                    "HERD_DATA_DIR)")
+def test_refinement_bookkeeping_where_nothing_grips(lifted_demo):
+    path = lifted_demo
+    cfg = GripConfig(trials=2, first_trials=3, settle_steps=2, hold_steps=3, lead_frames=2,
+                     ramp_frames=1)
+    refined, report = refine_grip(path, cfg)
+    original = RetargetResult.load(path)
+    assert (report.first_frame, report.lift_off) == (2, 4)   # lift-off: 2 cm above the start
+    # nothing grips: every frame of the segment keeps the zero correction and says so
+    assert report.gripped_steps.tolist() == [-1] * 2 + [0] * 6
+    assert not report.correction.any()
+    assert np.isnan(report.drop[:2]).all() and (report.drop[2:] == 0).all()
+    # the object's trajectory is the demonstration's; the arm is where it was before the
+    # segment, and within its settling sag (mm) in it
+    np.testing.assert_array_equal(refined.object_pose, original.object_pose)
+    np.testing.assert_array_equal(refined.hand_qpos[:2], original.hand_qpos[:2])
+    np.testing.assert_allclose(refined.hand_qpos[:, :6], original.hand_qpos[:, :6], atol=0.01)
+    assert refined.hand_targets is not None and refined.hand_targets.shape == (8, 30)
+    # the closure targets close the four fingers fully in the segment, not before it
+    ff2 = 9                                                  # FFJ2 in gym order
+    assert (refined.hand_targets[2:, ff2] == 1.6).all() and not refined.hand_targets[:2].any()
+    assert "gripped after release on 0 of 6 frames" in report.summary()
+    again, _ = refine_grip(path, cfg)
+    np.testing.assert_array_equal(again.hand_qpos, refined.hand_qpos)
