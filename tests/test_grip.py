@@ -39,6 +39,8 @@ def test_refinement_bookkeeping_where_nothing_grips(lifted_demo):
     # nothing grips: every frame of the segment keeps the zero correction and says so
     assert report.gripped_steps.tolist() == [-1] * 2 + [0] * 6
     assert not report.correction.any()
+    # the ramp (one frame here) takes the linear weight when the hand does not penetrate
+    assert report.ramp_weight[1] == 0.5 and np.isnan(report.ramp_weight[[0, *range(2, 8)]]).all()
     assert np.isnan(report.drop[:2]).all() and (report.drop[2:] == 0).all()
     # the object's trajectory is the demonstration's; the arm is where it was before the
     # segment, and within its settling sag (mm) in it

@@ -103,6 +103,7 @@ def test_object_state_round_trip_and_success():
     obs, _ = env.reset(seed=0, options={"start": {"hand_qpos": hand, "object_pose": _pose(target)}})
     np.testing.assert_allclose(obs[-3:], 0.0, atol=1e-9)
     assert not env.task.held(d) and not env.task.evaluate(m, d).success
+    assert env.task.hand_penetration(d) == 0.0
     # Held (the object in the palm touches palm and fingers) at the target: a success step;
     # held away from it: not.
     palm = env.task.palm_pos(d).copy()
@@ -111,6 +112,7 @@ def test_object_state_round_trip_and_success():
                                                           "object_pose": _pose(palm)}})
     touching = {m.geom_bodyid[g] for c in d.contact[:d.ncon] for g in c.geom}
     assert env.task.held(d), f"object in the palm touches bodies {touching}"
+    assert env.task.hand_penetration(d) > 0.0    # put there, it overlaps the hand
     assert env.task.evaluate(m, d).success
     scene["target_pos"] = palm + np.array([0.0, 0.0, 1.5 * TARGET_TOLERANCE])
     env.reset(seed=0, options={"scene": scene, "start": {"hand_qpos": hand,

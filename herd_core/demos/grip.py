@@ -30,8 +30,13 @@ Method (deterministic given ``seed``), on the ADROIT hand in the task's scene:
    at rest) with the object at the frame's pose; its targets are the corrected arm pose and
    the closure targets. A frame where no candidate grips keeps the previous correction and
    is reported as not gripped.
-4. Before the segment, the first correction is blended in linearly over ``ramp_frames``
-   frames (states and targets), so that the approach leads into the grasp.
+4. Before the segment, the first correction is blended in over ``ramp_frames`` frames
+   (states and targets), so that the approach leads into the grasp: frame ``first - k`` gets
+   the largest weight w ≤ 1 - k / (ramp_frames + 1) (on a grid of ``ramp_grid`` steps) at
+   which the hand, still in its IK posture there, penetrates the object by at most
+   ``ramp_penetration`` m. A linear blend alone is not enough: the correction was found with
+   the fingers settled around the object, and moving the open IK hand of an earlier frame by
+   it drove the mustard sample's fingers up to 46 mm into the bottle.
 
 The result is a :class:`RetargetResult` with the refined ``hand_qpos`` (velocities by finite
 differences at the demo's fps) and ``hand_targets``; the object's trajectory is unchanged, so
@@ -66,6 +71,8 @@ class GripConfig:
     lead_frames: int = 5
     lift: float = 0.01               # m above the start height that marks lift-off
     ramp_frames: int = 10
+    ramp_penetration: float = 0.005  # m of hand-object penetration allowed in the ramp
+    ramp_grid: int = 20
     drop_cost: float = 100.0         # score per m the object fell during the hold
     change_cost: float = 1.0         # score per unit of correction change (see _UNIT)
     seed: int = 0
@@ -75,6 +82,8 @@ class GripConfig:
         for name in counts:
             if getattr(self, name) < 1:
                 raise ValueError(f"GripConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.ramp_grid < 1 or self.ramp_penetration < 0:
+            raise ValueError("GripConfig.ramp_grid must be >= 1 and ramp_penetration >= 0")
         for name in ("lead_frames", "ramp_frames"):
             if getattr(self, name) < 0:
                 raise ValueError(f"GripConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -91,6 +100,7 @@ class GripReport:
     first_frame: int               # the grasp segment's first frame
     lift_off: int
     correction: np.ndarray         # (T, 6) added to the arm joints (ramp and segment)
+    ramp_weight: np.ndarray        # (T,) share of the first correction in the ramp, nan elsewhere
     gripped_steps: np.ndarray      # (T,) of the hold test, -1 outside the segment
     drop: np.ndarray               # (T,) m the object fell during it, nan outside the segment
 
@@ -168,6 +178,14 @@ class _Trials:
         drop = float(pose[2]) - lowest
         return gripped - cfg.drop_cost * drop, gripped, drop, settled, target
 
+    def penetration(self, t: int, q: np.ndarray) -> float:
+        """Deepest hand-object penetration (m, >= 0) of hand posture ``q`` at frame ``t``."""
+        env = self.env
+        env.reset(seed=0, options={"start": {"hand_qpos": q, "hand_qvel": np.zeros_like(q),
+                                             "object_pose": self.result.object_pose[t],
+                                             "object_vel": np.zeros(6)}})
+        return env.task.hand_penetration(env.data)
+
     def close(self) -> None:
         self.env.close()
 
@@ -206,21 +224,27 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
             correction[t] = prev
             if progress is not None:
                 progress(t, first, n, int(gripped[t]))
+        ramp = np.full(n, np.nan)
+        for k in range(1, config.ramp_frames + 1):   # blend the first correction in
+            t = first - k
+            if t < 0:
+                break
+            most = 1.0 - k / (config.ramp_frames + 1)
+            for w in np.linspace(most, 0.0, config.ramp_grid + 1):
+                q = qpos[t].copy()
+                q[ARM] += w * correction[first]
+                if w == 0.0 or trials.penetration(t, q) <= config.ramp_penetration:
+                    break
+            ramp[t] = w
+            correction[t] = w * correction[first]
+            qpos[t, ARM] += correction[t]
+            targets[t, ARM] += correction[t]
     finally:
         trials.close()
-    # blend the first correction in over the approach
-    for k in range(1, config.ramp_frames + 1):
-        t = first - k
-        if t < 0:
-            break
-        w = 1.0 - k / (config.ramp_frames + 1)
-        correction[t] = w * correction[first]
-        qpos[t, ARM] += correction[t]
-        targets[t, ARM] += correction[t]
     qvel = np.gradient(qpos, 1.0 / r.fps, axis=0) if n > 1 else np.zeros_like(qpos)
     refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, hand_targets=targets)
     return refined, GripReport(first_frame=first, lift_off=lift_off, correction=correction,
-                               gripped_steps=gripped, drop=drop)
+                               gripped_steps=gripped, drop=drop, ramp_weight=ramp)
 
 
 def main(argv: list[str] | None = None) -> int:

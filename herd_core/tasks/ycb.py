@@ -190,20 +190,34 @@ class YcbTask(RelocateTask):
         data.qvel[self.obj_dadr] = qvel
 
     # -- reward ------------------------------------------------------------------------------------------
-    def held(self, data: mujoco.MjData) -> bool:
-        """Whether the robot grips the object now (see the module docstring)."""
-        if data.ncon == 0:
-            return False
+    def _robot_contacts(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Over the current contacts: which are between the object and the robot, whether
+        the object is their geom1, and the robot body of each."""
         bodies = self._geom_body[data.contact.geom]          # (ncon, 2)
         first = bodies[:, 0] == self.obj_body
         other = np.where(first, bodies[:, 1], bodies[:, 0])
         mine = (first | (bodies[:, 1] == self.obj_body)) & self._robot_body[other]
+        return mine, first, other
+
+    def held(self, data: mujoco.MjData) -> bool:
+        """Whether the robot grips the object now (see the module docstring)."""
+        if data.ncon == 0:
+            return False
+        mine, first, other = self._robot_contacts(data)
         if not mine.any():
             return False
         # MuJoCo's contact normal points from geom1 to geom2: outward from the object when
         # the object is geom1
         normals = data.contact.frame[mine, :3] * np.where(first[mine], 1.0, -1.0)[:, None]
         return grips(other[mine], normals)
+
+    def hand_penetration(self, data: mujoco.MjData) -> float:
+        """Deepest penetration (m, >= 0) between the robot and the object in the current
+        contacts (those of the last mj_forward or step)."""
+        if data.ncon == 0:
+            return 0.0
+        mine = self._robot_contacts(data)[0]
+        return float(max(0.0, -data.contact.dist[mine].min())) if mine.any() else 0.0
 
     def evaluate(self, model, data):
         obj, palm, target, dist = self.positions(data)
