@@ -637,7 +637,8 @@ def _gripped(retarget_path: Path, folder: Path, trials: int) -> Path:
     atomic_write_json(folder / "grip.json", {
         "summary": report.summary(), "first_frame": report.first_frame,
         "lift_off": report.lift_off, "gripped_steps": report.gripped_steps.tolist(),
-        "correction": report.correction.round(6).tolist()})
+        "correction": report.correction.round(6).tolist(),
+        "ramp_weight": [None if np.isnan(w) else float(w) for w in report.ramp_weight]})
     tmp = folder / (GRIP_FILE + ".tmp.npz")
     refined.save(tmp)
     tmp.replace(out)

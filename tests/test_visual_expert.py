@@ -120,6 +120,7 @@ def test_run_with_grip_refinement_keeps_the_refined_states(tmp_path, lifted_demo
     report = json.loads((tmp_path / "run" / "grip.json").read_text())
     assert refined.hand_targets is not None and report["first_frame"] == 0  # 5 frames lead
     assert len(report["gripped_steps"]) == refined.length == 8
+    assert report["ramp_weight"] == [None] * 8                # the segment starts at frame 0
     # a demonstration without a lift has no grasp to refine: refused, with the reason
     flat = _synthetic_demo(tmp_path / "flat.npz")
     with pytest.raises(ValueError, match="never rises"):
