@@ -280,15 +280,16 @@ def _shutdown(procs: list, conns: list[Connection]) -> None:
     conns.clear()
 
 
-def _split(n: int, parts: int) -> list[tuple[int, int]]:
-    """Contiguous, balanced [start, stop) chunks; the first n % parts get one more."""
-    base, extra = divmod(n, parts)
-    bounds, start = [], 0
-    for k in range(parts):
-        stop = start + base + (k < extra)
-        bounds.append((start, stop))
-        start = stop
-    return bounds
+def _deal(n: int, parts: int) -> list[np.ndarray]:
+    """Episode indices of each part, dealt round-robin (part k gets k, k + parts, ...).
+
+    Not contiguous chunks: a batch is often ordered by kind (a curriculum stage's own episodes
+    first, then its replays; the Jacobian's 72 perturbed robots then the unperturbed one), and
+    kinds differ in cost (an object held for all 200 steps keeps ~6 contacts), so contiguous
+    chunks left one worker idle for a third of a mustard batch. Each episode's trajectory
+    depends only on its own seed, robot and start, so the deal changes no result.
+    """
+    return [np.arange(k, n, parts) for k in range(parts)]
 
 
 class Sampler:
@@ -426,12 +427,13 @@ class Sampler:
         elif self.workers == 0:
             paths = _run_episodes(self._envs, req)
         else:
-            chunks = [(a, b) for a, b in _split(n, self.workers) if b > a]
-            subs = [_Request(policy=req.policy, alphas=req.alphas[a:b], seeds=req.seeds[a:b],
-                             noise_seeds=req.noise_seeds[a:b], deterministic=req.deterministic,
+            dealt = [i for i in _deal(n, self.workers) if i.size]
+            subs = [_Request(policy=req.policy, alphas=req.alphas[i], seeds=req.seeds[i],
+                             noise_seeds=req.noise_seeds[i], deterministic=req.deterministic,
                              reward=req.reward, horizon=req.horizon,
-                             starts=None if req.starts is None else req.starts[a:b])
-                    for a, b in chunks]
+                             starts=None if req.starts is None
+                             else tuple(req.starts[j] for j in i))
+                    for i in dealt]
             try:
                 parts = self._run_ray(subs) if self._actors else self._run_processes(subs)
             except SamplerError:
@@ -440,7 +442,13 @@ class Sampler:
                 # e.g. Ctrl-C while workers still owe answers: the pipes are out of step now
                 self._broken = f"interrupted by {type(e).__name__}"
                 raise
-            paths = [p for part in parts for p in part]
+            slots: list[Trajectory | None] = [None] * n
+            for i, part in zip(dealt, parts, strict=True):
+                for j, p in zip(i, part, strict=True):
+                    slots[j] = p
+            paths = [p for p in slots if p is not None]
+            if len(paths) != n:
+                raise SamplerError(f"the workers returned {len(paths)} of {n} episodes")
         steps = sum(p.length for p in paths)
         self.episodes += n
         self.env_steps += steps

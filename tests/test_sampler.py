@@ -11,8 +11,8 @@ from herd_core.policy import GaussianMLPPolicy
 from herd_core.sampler import (
     Sampler,
     SamplerError,
+    _deal,
     _Request,
-    _split,
     policy_mean_rowwise,
 )
 
@@ -56,9 +56,9 @@ def test_rowwise_mean_is_batch_invariant(policy):
     np.testing.assert_allclose(full, policy.mean(obs), rtol=0, atol=1e-12)
 
 
-def test_split_is_balanced_and_contiguous():
-    assert _split(7, 3) == [(0, 3), (3, 5), (5, 7)]
-    assert _split(2, 3) == [(0, 1), (1, 2), (2, 2)]
+def test_deal_is_balanced_and_covers_every_episode_once():
+    assert [d.tolist() for d in _deal(7, 3)] == [[0, 3, 6], [1, 4], [2, 5]]
+    assert [d.tolist() for d in _deal(2, 3)] == [[0], [1], []]
 
 
 def test_bit_identical_for_any_worker_count(policy, local):

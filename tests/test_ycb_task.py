@@ -159,6 +159,11 @@ def test_sampler_starts_are_deterministic():
             np.testing.assert_allclose(a.paths[k].obs[0, 6:30], 0.05 * k)
         with pytest.raises(ValueError, match="one entry"):
             s.sample(policy, alphas, np.arange(4), horizon=5, starts=starts[:2])
+    # dealt to two workers, every episode still starts where it was told, in its place
+    with Sampler(MUSTARD, "sawyer", workers=2, seed=0, envs_per_worker=2) as s2:
+        c = s2.sample(policy, alphas, np.arange(4), horizon=5, starts=starts)
+    for p, q in zip(a.paths, c.paths, strict=True):
+        np.testing.assert_array_equal(p.obs, q.obs)
 
 
 def test_reverse_curriculum_stages():
