@@ -211,15 +211,17 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
             half = np.repeat(box, 3)
             count = config.first_trials if start else config.trials
             candidates = [prev] + [prev + rng.uniform(-half, half) for _ in range(count - 1)]
-            best = None
-            for c in candidates:
+            best = fallback = None
+            for k, c in enumerate(candidates):
                 score, steps, fell, settled, target = trials.run(t, c)
                 score -= config.change_cost * float(np.abs((c - prev) / _UNIT).sum())
+                if k == 0:   # candidates[0] is prev: what the frame keeps if nothing grips
+                    fallback = (0.0, c, steps, fell, settled, target)
                 if steps > 0 and (best is None or score > best[0]):
                     best = (score, c, steps, fell, settled, target)
             if best is None:     # nothing grips here: keep going with the previous correction
-                _, steps, fell, settled, target = trials.run(t, prev)
-                best = (0.0, prev, steps, fell, settled, target)
+                assert fallback is not None
+                best = fallback
             _, prev, gripped[t], drop[t], qpos[t], targets[t] = best
             correction[t] = prev
             if progress is not None:

@@ -204,7 +204,7 @@ class YcbTask(RelocateTask):
         if data.ncon == 0:
             return False
         mine, first, other = self._robot_contacts(data)
-        if not mine.any():
+        if np.count_nonzero(mine) < HOLD_BODIES:   # most steps: cheap exit before the normals
             return False
         # MuJoCo's contact normal points from geom1 to geom2: outward from the object when
         # the object is geom1
