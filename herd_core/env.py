@@ -68,9 +68,18 @@ class HerdEnv(gym.Env):
         src = np.array([m.actuator_ctrlrange[i] for i in self._hand_act])
         self._act_mid = src.mean(axis=1)
         self._act_rng = 0.5 * (src[:, 1] - src[:, 0])
+        # A servo's force is gain·ctrl + bias·q; the source robot's gains convert targets.
+        self._servo_gain = m.actuator_gainprm[self._hand_act, 0].copy()
+        self._servo_bias = m.actuator_biasprm[self._hand_act, 1].copy()
         n_arm = len(self.task.arm_joints)
         self._arm_slice = slice(0, n_arm)
         self._adroit_arm_jnt = np.array([jid(j) for j in self.task.arm_joints])
+        # The robot that carries the forearm at α > 0 is sent to where the source robot's arm
+        # servos would rest (gain·ctrl + bias·q = bias force on the joint: 2.5 × ctrl less the
+        # sag for ADROIT's arm), so that an action moves the forearm as far at α = 1 as at
+        # α = 0; a 1:1 reading of the command moved it 2.5 × less.
+        self._arm_dadr = self._hand_dadr[self._arm_slice]
+        self._arm_source_range = m.jnt_range[self._adroit_arm_jnt].copy()
         self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
         self.controller: EndEffectorController | None = None
         if asm is None:   # the ADROIT hand alone: its arm joints are actuated as in gym
@@ -131,9 +140,32 @@ class HerdEnv(gym.Env):
         """The hand's joint values now, gym order (the arm joints as the simulator has them)."""
         return self.data.qpos[self._hand_qadr].copy()
 
+    def hand_qvel(self) -> np.ndarray:
+        """The hand's joint velocities now, gym order."""
+        return self.data.qvel[self._hand_dadr].copy()
+
+    def _arm_rest(self, ctrl: np.ndarray, load: np.ndarray) -> np.ndarray:
+        """Where the source robot's arm servos come to rest under ``load``, in its ranges."""
+        sl, src = self._arm_slice, self._arm_source_range
+        gain, bias = self._servo_gain[sl], self._servo_bias[sl]
+        servo = bias != 0
+        q = np.where(servo, (load - gain * ctrl) / np.where(servo, bias, 1), ctrl)
+        return np.minimum(np.maximum(q, src[:, 0]), src[:, 1])
+
     def action_for_targets(self, q: np.ndarray) -> np.ndarray:
-        """The (unclipped) actions whose hand joint targets are ``q`` (..., act_dim)."""
-        return (np.asarray(q, dtype=np.float64) - self._act_mid) / self._act_rng
+        """The (unclipped) action whose servos come to rest at hand joint values ``q``
+        (act_dim,), with the bias forces (gravity) of the simulator's state now.
+
+        A servo rests where gain·ctrl + bias·q balances the bias force on its joint. The two
+        matter on the ADROIT arm as gymnasium-robotics ships it: its servos (gain 500, bias
+        -200) rest at 2.5 × ctrl without load, and the hand's weight sags the slide that
+        carries it by about 9 cm; a 1:1 mapping drove the arm's rotations 0.2 rad off their
+        targets within 3 steps. Fingers (gain = -bias) are light and rest at about ctrl."""
+        q = np.asarray(q, dtype=np.float64)
+        load = self.data.qfrc_bias[self._hand_dadr]
+        servo = self._servo_bias != 0
+        ctrl = np.where(servo, (load - self._servo_bias * q) / np.where(servo, self._servo_gain, 1), q)
+        return (ctrl - self._act_mid) / self._act_rng
 
     def _set_start(self, start: dict[str, Any]) -> None:
         """Start from a demonstration state: ``hand_qpos``/``hand_qvel`` (gym order) and the
@@ -184,7 +216,7 @@ class HerdEnv(gym.Env):
         d.ctrl[self._hand_act] = q_cmd     # MuJoCo clamps to each joint's current ctrlrange
         if self.controller is None:
             return
-        arm_cmd = q_cmd[self._arm_slice]
+        arm_cmd = self._arm_rest(q_cmd[self._arm_slice], d.qfrc_bias[self._arm_dadr])
         arm_rng = m.jnt_range[self._adroit_arm_jnt]
         arm_servo = np.minimum(np.maximum(arm_cmd, arm_rng[:, 0]), arm_rng[:, 1])
         d.ctrl[self._robot_act] = self.controller.joint_targets(

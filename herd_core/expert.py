@@ -638,6 +638,7 @@ def _gripped(retarget_path: Path, folder: Path, trials: int) -> Path:
         "summary": report.summary(), "first_frame": report.first_frame,
         "lift_off": report.lift_off, "gripped_steps": report.gripped_steps.tolist(),
         "correction": report.correction.round(6).tolist(),
+        "ramp_gripped": report.ramp_gripped, "ramp_penetration": report.ramp_penetration,
         "ramp_weight": [None if np.isnan(w) else float(w) for w in report.ramp_weight]})
     tmp = folder / (GRIP_FILE + ".tmp.npz")
     refined.save(tmp)
@@ -669,13 +670,15 @@ def visual_demo_inputs(task_id: str, robot: str, retarget_path: str | Path
                         object_pose=r.object_pose, object_vel=r.object_vel)
     env = make_env(task_id, robot, seed=0)
     try:
-        observed, goals = [], []
+        observed, actions, goals = [], [], []
         for t in range(states.length):   # one reset per frame: its observation and success
             observed.append(env.reset(seed=0, options={"start": states.state(t)})[0])
+            if t + 1 < states.length:    # the last frame has no next frame to act toward
+                actions.append(env.action_for_targets(r.targets[t + 1]))
             if env.task.evaluate(env.model, env.data).success:
                 goals.append(t)
-        obs = np.stack(observed[:-1])     # the last frame has no next frame to act toward
-        act = np.clip(env.action_for_targets(r.targets[1:]), -1.0, 1.0)
+        obs = np.stack(observed[:-1])
+        act = np.clip(np.array(actions), -1.0, 1.0)
         env.reset(seed=0)
         reset_hand_q = env.hand_qpos()
     finally:

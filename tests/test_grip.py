@@ -39,14 +39,21 @@ def test_refinement_bookkeeping_where_nothing_grips(lifted_demo):
     # nothing grips: every frame of the segment keeps the zero correction and says so
     assert report.gripped_steps.tolist() == [-1] * 2 + [0] * 6
     assert not report.correction.any()
-    # the ramp (one frame here) takes the linear weight when the hand does not penetrate
+    # the approach (one frame here) blends the correction in linearly; it is simulated, so
+    # its state is the simulator's, and it ends in a closing of the grasp like the others
     assert report.ramp_weight[1] == 0.5 and np.isnan(report.ramp_weight[[0, *range(2, 8)]]).all()
+    assert report.ramp_gripped == 0 and report.ramp_penetration >= 0
     assert np.isnan(report.drop[:2]).all() and (report.drop[2:] == 0).all()
-    # the object's trajectory is the demonstration's; the arm is where it was before the
-    # segment, and within its settling sag (mm) in it
+    # the object's poses are the demonstration's; the arm is where it was before the
+    # approach, and within its tracking lag and settling sag (1 cm, 0.02 rad) after it
     np.testing.assert_array_equal(refined.object_pose, original.object_pose)
-    np.testing.assert_array_equal(refined.hand_qpos[:2], original.hand_qpos[:2])
-    np.testing.assert_allclose(refined.hand_qpos[:, :6], original.hand_qpos[:, :6], atol=0.01)
+    np.testing.assert_array_equal(refined.hand_qpos[0], original.hand_qpos[0])
+    np.testing.assert_array_equal(refined.hand_qvel[0], original.hand_qvel[0])
+    assert not refined.hand_qpos[1].tolist() == original.hand_qpos[1].tolist()
+    # the simulated states carry the simulator's velocities and the object rests where pinned
+    assert not refined.object_vel[1:].any()
+    np.testing.assert_array_equal(refined.object_vel[0], original.object_vel[0])
+    np.testing.assert_allclose(refined.hand_qpos[:, :6], original.hand_qpos[:, :6], atol=0.02)
     assert refined.hand_targets is not None and refined.hand_targets.shape == (8, 30)
     # the closure targets close the four fingers fully in the segment, not before it
     ff2 = 9                                                  # FFJ2 in gym order

@@ -105,12 +105,24 @@ def test_alpha_one_arm_reaches_and_gripper_closes(robot):
     a[3] = -0.4         # ARRz
     for _ in range(120):
         env.step(a)
+    # the forearm goes where the ADROIT arm's servos rest for the command (2.5 × ctrl, less
+    # the sag under the robot's load), as the hand alone would carry it
     q_cmd = env._act_mid[:4] + a[:4] * env._act_rng[:4]
-    p_star, _ = env.controller.arm_kin.transform(q_cmd)
+    p_star, _ = env.controller.arm_kin.transform(env._arm_rest(q_cmd, d.qfrc_bias[env._arm_dadr]))
     h_pos, h_rot = env.evolvable.assembly.mount_home
     desired = h_pos + h_rot @ p_star
     assert np.linalg.norm(d.xpos[forearm] - start) > 0.15, "the end effector did not move"
     assert np.linalg.norm(d.xpos[forearm] - desired) < 0.02
+    source = herd_core.make_env("door", robot, alpha=0.0)
+    source.reset(seed=0)
+    for _ in range(120):
+        source.step(a)
+    # the same action moves the forearm about as far at α = 0 (Sawyer: 0.38 m against 0.50 m;
+    # reading the command 1:1 gave 0.20 m). The rest is sag: the forearm's subtree weighs
+    # 4.9 kg at α = 0 (the ADROIT hand), 0.36 kg at α = 1 (the gripper)
+    moved = np.linalg.norm(d.xpos[forearm] - start)
+    moved_at_0 = np.linalg.norm(source.data.xpos[forearm] - start)
+    assert abs(moved - moved_at_0) < 0.35 * moved_at_0
 
     # Closing moves every actuated servo toward its closed end (robosuite's format_action sign).
     servos = [sv for sv in env.evolvable.assembly.gripper.servos if sv.actuator]

@@ -78,6 +78,26 @@ def test_object_in_the_scene(robot):
 
 
 @needs_data
+def test_targets_are_where_the_servos_rest():
+    """ADROIT's arm servos rest at 2.5 × ctrl (gain 500, bias -200) less the hand's weight
+    over their stiffness: an action made from targets holds the arm there, from any posture."""
+    from herd_core.env import make_env
+
+    env = make_env(MUSTARD, "adroit", seed=0)
+    env.reset(seed=0)
+    q = env.hand_qpos()
+    q[:6] += [0.05, 0.05, 0.1, 0.2, -0.2, 0.3]           # away from the reset posture
+    env.reset(seed=0, options={"start": {"hand_qpos": q, "object_pose": [1.0, 0, 0.1, 1, 0, 0, 0]}})
+    hold = env.action_for_targets(q)
+    assert np.abs(hold[:6]).max() <= 1.0
+    for _ in range(50):
+        env.step(hold)
+    # a 1:1 mapping drove the rotations 0.2 rad away within 3 steps; without the weight
+    # the slide carrying the hand sagged 9 cm
+    assert np.abs(env.hand_qpos()[:6] - q[:6]).max() < 0.005
+
+
+@needs_data
 def test_object_state_round_trip_and_success():
     from herd_core.env import make_env
 

@@ -27,20 +27,30 @@ Method (deterministic given ``seed``), on the ADROIT hand in the task's scene:
    number of gripped steps of the hold, minus ``drop_cost`` per metre the object fell, minus
    ``change_cost`` per unit of change from the previous correction (1 cm or 0.1 rad = 1).
 3. The frame's refined state is the hand at the end of the settle (fingers on the object,
-   at rest) with the object at the frame's pose; its targets are the corrected arm pose and
-   the closure targets. A frame where no candidate grips keeps the previous correction and
-   is reported as not gripped.
-4. Before the segment, the first correction is blended in over ``ramp_frames`` frames
-   (states and targets), so that the approach leads into the grasp: frame ``first - k`` gets
-   the largest weight w ≤ 1 - k / (ramp_frames + 1) (on a grid of ``ramp_grid`` steps) at
-   which the hand, still in its IK posture there, penetrates the object by at most
-   ``ramp_penetration`` m. A linear blend alone is not enough: the correction was found with
-   the fingers settled around the object, and moving the open IK hand of an earlier frame by
-   it drove the mustard sample's fingers up to 46 mm into the bottle.
+   with the simulator's velocities there) with the object at the frame's pose, at rest as it
+   was tested; its targets are the corrected arm pose and the closure targets. A frame where
+   no candidate grips keeps the previous correction and is reported as not gripped.
+4. The approach into the grasp is simulated, not interpolated: from the IK state of frame
+   ``first - ramp_frames - 1``, the hand servos to targets that move, frame by frame in the
+   demonstration's time (about 3.3 env steps a frame at 30 fps), through the IK states (with
+   the penetration penalty: the hand outside the object) to the first frame's closure
+   targets, the arm correction blended in linearly, with the object pinned at the
+   demonstration's pose; the ``ramp_frames`` states are the simulator's at those frames' times.
+   On the mustard sample this approach closes into a grip held for the whole test; through
+   the IK joints without the penalty (fingers inside the bottle) it grips nothing.
+   Contacts keep the hand out of the object, and the rollout then closes the grasp exactly as
+   a candidate of step 2 does, so the report says whether the approach leads into a grip.
+   Why: interpolated states were not states the hand reaches. A linear blend of the
+   correction drove the mustard sample's open IK fingers up to 46 mm into the bottle; limiting
+   the blend to 5 mm of penetration left weights of 0.05–0.09, and the hand jumped 3 cm into
+   the grip pose at the segment's first frame. Finite-difference velocities between states
+   refined frame by frame were no better (finger joints at 10–22 rad/s around the grasp's
+   start), so every refined state carries the simulator's velocities instead.
 
-The result is a :class:`RetargetResult` with the refined ``hand_qpos`` (velocities by finite
-differences at the demo's fps) and ``hand_targets``; the object's trajectory is unchanged, so
-task names ``ycb:<object>@FILE`` of the IK result and of the refined one are the same task.
+The result is a :class:`RetargetResult` with the refined ``hand_qpos`` and
+``hand_qvel`` from step 4 on, and ``hand_targets``; the object's poses are unchanged (its
+velocities are zero where it was pinned), so task names ``ycb:<object>@FILE`` of the IK result
+and of the refined one are the same task.
 """
 
 from __future__ import annotations
@@ -54,6 +64,7 @@ import mujoco
 import numpy as np
 
 from herd_core.demos.retarget import JOINT_NAMES, RetargetResult
+from herd_core.tasks import FRAME_SKIP
 
 ARM = slice(0, 6)          # ARTx, ARTy, ARTz, ARRx, ARRy, ARRz in gym order
 _UNIT = np.array([0.01, 0.01, 0.01, 0.1, 0.1, 0.1])   # what counts as 1 in change_cost
@@ -70,9 +81,7 @@ class GripConfig:
     thumb_squeeze: float = 2.0
     lead_frames: int = 5
     lift: float = 0.01               # m above the start height that marks lift-off
-    ramp_frames: int = 10
-    ramp_penetration: float = 0.005  # m of hand-object penetration allowed in the ramp
-    ramp_grid: int = 20
+    ramp_frames: int = 10            # simulated approach frames before the segment
     drop_cost: float = 100.0         # score per m the object fell during the hold
     change_cost: float = 1.0         # score per unit of correction change (see _UNIT)
     seed: int = 0
@@ -82,8 +91,6 @@ class GripConfig:
         for name in counts:
             if getattr(self, name) < 1:
                 raise ValueError(f"GripConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.ramp_grid < 1 or self.ramp_penetration < 0:
-            raise ValueError("GripConfig.ramp_grid must be >= 1 and ramp_penetration >= 0")
         for name in ("lead_frames", "ramp_frames"):
             if getattr(self, name) < 0:
                 raise ValueError(f"GripConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -103,6 +110,8 @@ class GripReport:
     ramp_weight: np.ndarray        # (T,) share of the first correction in the ramp, nan elsewhere
     gripped_steps: np.ndarray      # (T,) of the hold test, -1 outside the segment
     drop: np.ndarray               # (T,) m the object fell during it, nan outside the segment
+    ramp_gripped: int              # gripped steps when the simulated approach closes the grasp
+    ramp_penetration: float        # m, deepest hand-object penetration in the approach states
 
     def summary(self) -> str:
         seg = self.gripped_steps[self.first_frame:]
@@ -113,7 +122,9 @@ class GripReport:
                 f"(lift-off at {self.lift_off}); gripped after release on {held} of {seg.size} "
                 f"frames ({full} for the whole hold); median gripped steps "
                 f"{float(np.median(seg)):.0f}; arm correction up to "
-                f"{1000 * shift[:, :3].max():.0f} mm and {shift[:, 3:].max():.2f} rad")
+                f"{1000 * shift[:, :3].max():.0f} mm and {shift[:, 3:].max():.2f} rad; the "
+                f"simulated approach grips for {self.ramp_gripped} steps "
+                f"(penetration up to {1000 * self.ramp_penetration:.1f} mm)")
 
 
 def grasp_segment(object_z: np.ndarray, lead_frames: int, lift: float) -> tuple[int, int]:
@@ -125,6 +136,16 @@ def grasp_segment(object_z: np.ndarray, lead_frames: int, lift: float) -> tuple[
                          "demonstration has no lift, so there is no grasp to refine")
     lift_off = int(above[0])
     return max(0, lift_off - lead_frames), lift_off
+
+
+@dataclass(frozen=True)
+class _Trial:
+    score: float            # gripped steps minus the drop cost (not the change cost)
+    gripped: int            # steps of the hold the object stayed gripped
+    drop: float             # m the object fell during the hold
+    qpos: np.ndarray        # the settled hand
+    qvel: np.ndarray
+    target: np.ndarray      # the closure targets
 
 
 class _Trials:
@@ -153,22 +174,25 @@ class _Trials:
         target[self.thumb] = q[self.thumb] + self.config.thumb_squeeze * push_out
         return target
 
-    def run(self, t: int, correction: np.ndarray) -> tuple[float, int, float, np.ndarray, np.ndarray]:
-        """(score without the change cost, gripped steps, drop, settled hand qpos, targets)."""
-        env, r, cfg = self.env, self.result, self.config
-        task, m, d = env.task, env.model, env.data
-        q = r.hand_qpos[t].copy()
+    def run(self, t: int, correction: np.ndarray) -> _Trial:
+        """Candidate ``correction`` at frame ``t``, the hand starting at rest."""
+        q = self.result.hand_qpos[t].copy()
         q[ARM] += correction
-        pose = r.object_pose[t]
-        env.reset(seed=0, options={"start": {"hand_qpos": q, "hand_qvel": np.zeros_like(q),
-                                             "object_pose": pose, "object_vel": np.zeros(6)}})
-        target = self.closure_targets(t, q)
+        pose = self.result.object_pose[t]
+        self.env.reset(seed=0, options={"start": {
+            "hand_qpos": q, "hand_qvel": np.zeros_like(q), "object_pose": pose,
+            "object_vel": np.zeros(6)}})
+        return self._close_and_hold(pose, self.closure_targets(t, q))
+
+    def _close_and_hold(self, pose: np.ndarray, target: np.ndarray) -> _Trial:
+        """Close on the object pinned at ``pose`` for ``settle_steps``, then release it."""
+        env, cfg = self.env, self.config
+        task, d = env.task, env.data
         action = env.action_for_targets(target)
         for _ in range(cfg.settle_steps):
             env.step(action)
-            task.set_object_state(m, d, pose, None)
-            mujoco.mj_forward(m, d)
-        settled = env.hand_qpos()
+            self._pin(pose)
+        settled_q, settled_v = env.hand_qpos(), env.hand_qvel()
         gripped, lowest = 0, float(pose[2])
         if task.held(d):
             for _ in range(cfg.hold_steps):
@@ -176,15 +200,38 @@ class _Trials:
                 gripped += bool(task.held(d))
                 lowest = min(lowest, float(task.positions(d)[0][2]))
         drop = float(pose[2]) - lowest
-        return gripped - cfg.drop_cost * drop, gripped, drop, settled, target
+        return _Trial(gripped - cfg.drop_cost * drop, gripped, drop, settled_q, settled_v, target)
 
-    def penetration(self, t: int, q: np.ndarray) -> float:
-        """Deepest hand-object penetration (m, >= 0) of hand posture ``q`` at frame ``t``."""
-        env = self.env
-        env.reset(seed=0, options={"start": {"hand_qpos": q, "hand_qvel": np.zeros_like(q),
-                                             "object_pose": self.result.object_pose[t],
-                                             "object_vel": np.zeros(6)}})
-        return env.task.hand_penetration(env.data)
+    def _pin(self, pose: np.ndarray) -> None:
+        self.env.task.set_object_state(self.env.model, self.env.data, pose, None)
+        mujoco.mj_forward(self.env.model, self.env.data)
+
+    def approach(self, start: int, first: int, targets: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, float, _Trial]:
+        """Servo from frame ``start``'s IK state through ``targets`` (frames start..first),
+        in the demonstration's time, the object pinned at each frame's pose. Returns the hand
+        (qpos, qvel) at frames start+1..first-1, the deepest penetration there, and the trial
+        of closing the grasp at the end."""
+        env, r = self.env, self.result
+        steps_per_frame = 1.0 / (r.fps * env.model.opt.timestep * FRAME_SKIP)
+        env.reset(seed=0, options={"start": {
+            "hand_qpos": r.hand_qpos[start], "hand_qvel": r.hand_qvel[start],
+            "object_pose": r.object_pose[start], "object_vel": np.zeros(6)}})
+        at = {int(round(k * steps_per_frame)): k for k in range(1, first - start)}
+        qpos, qvel, deepest = [], [], 0.0
+        for n in range(1, int(round((first - start) * steps_per_frame)) + 1):
+            u = min(n / steps_per_frame, first - start)      # frames since start
+            k = min(int(u), first - start - 1)
+            target = targets[k] + (u - k) * (targets[k + 1] - targets[k])
+            env.step(env.action_for_targets(target))
+            self._pin(r.object_pose[start + int(round(u))])
+            if n in at:
+                qpos.append(env.hand_qpos())
+                qvel.append(env.hand_qvel())
+                deepest = max(deepest, env.task.hand_penetration(env.data))
+        shape = (-1, len(JOINT_NAMES))
+        return (np.array(qpos).reshape(shape), np.array(qvel).reshape(shape), deepest,
+                self._close_and_hold(r.object_pose[first], targets[-1]))
 
     def close(self) -> None:
         self.env.close()
@@ -198,10 +245,12 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
     first, lift_off = grasp_segment(r.object_pose[:, 2], config.lead_frames, config.lift)
     n = r.length
     rng = np.random.default_rng(config.seed)
-    qpos, targets = r.hand_qpos.copy(), r.targets.copy()
+    qpos, qvel, targets = r.hand_qpos.copy(), r.hand_qvel.copy(), r.targets.copy()
+    object_vel = r.object_vel.copy()
     correction = np.zeros((n, 6))
     gripped = np.full(n, -1, dtype=int)
     drop = np.full(n, np.nan)
+    ramp = np.full(n, np.nan)
     trials = _Trials(path, r, config)
     try:
         prev = np.zeros(6)
@@ -211,42 +260,45 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
             half = np.repeat(box, 3)
             count = config.first_trials if start else config.trials
             candidates = [prev] + [prev + rng.uniform(-half, half) for _ in range(count - 1)]
-            best = fallback = None
+            best: tuple[float, np.ndarray, _Trial] | None = None
+            fallback = None
             for k, c in enumerate(candidates):
-                score, steps, fell, settled, target = trials.run(t, c)
-                score -= config.change_cost * float(np.abs((c - prev) / _UNIT).sum())
+                trial = trials.run(t, c)
+                score = trial.score - config.change_cost * float(np.abs((c - prev) / _UNIT).sum())
                 if k == 0:   # candidates[0] is prev: what the frame keeps if nothing grips
-                    fallback = (0.0, c, steps, fell, settled, target)
-                if steps > 0 and (best is None or score > best[0]):
-                    best = (score, c, steps, fell, settled, target)
+                    fallback = (0.0, c, trial)
+                if trial.gripped > 0 and (best is None or score > best[0]):
+                    best = (score, c, trial)
             if best is None:     # nothing grips here: keep going with the previous correction
                 assert fallback is not None
                 best = fallback
-            _, prev, gripped[t], drop[t], qpos[t], targets[t] = best
-            correction[t] = prev
+            _, prev, trial = best
+            correction[t], gripped[t], drop[t] = prev, trial.gripped, trial.drop
+            qpos[t], qvel[t], targets[t] = trial.qpos, trial.qvel, trial.target
+            object_vel[t] = 0.0          # as tested: pinned, then released at rest
             if progress is not None:
                 progress(t, first, n, int(gripped[t]))
-        ramp = np.full(n, np.nan)
-        for k in range(1, config.ramp_frames + 1):   # blend the first correction in
-            t = first - k
-            if t < 0:
-                break
-            most = 1.0 - k / (config.ramp_frames + 1)
-            for w in np.linspace(most, 0.0, config.ramp_grid + 1):
-                q = qpos[t].copy()
-                q[ARM] += w * correction[first]
-                if w == 0.0 or trials.penetration(t, q) <= config.ramp_penetration:
-                    break
-            ramp[t] = w
-            correction[t] = w * correction[first]
-            qpos[t, ARM] += correction[t]
-            targets[t, ARM] += correction[t]
+        ramp_gripped, deepest = 0, 0.0
+        start = max(0, first - config.ramp_frames - 1)
+        if first > start:        # the approach: from start's IK state into the first grasp
+            frames = np.arange(start, first + 1)
+            weight = (frames - start) / (first - start)
+            plan = np.vstack([r.hand_qpos[start:first], targets[first]])
+            plan[:-1, ARM] += weight[:-1, None] * correction[first]
+            ramp_q, ramp_v, deepest, closing = trials.approach(start, first, plan)
+            inner = frames[1:-1]
+            qpos[inner], qvel[inner], targets[inner] = ramp_q, ramp_v, plan[1:-1]
+            object_vel[inner] = 0.0
+            correction[inner] = weight[1:-1, None] * correction[first]
+            ramp[inner] = weight[1:-1]
+            ramp_gripped = closing.gripped
     finally:
         trials.close()
-    qvel = np.gradient(qpos, 1.0 / r.fps, axis=0) if n > 1 else np.zeros_like(qpos)
-    refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, hand_targets=targets)
+    refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, object_vel=object_vel,
+                                  hand_targets=targets)
     return refined, GripReport(first_frame=first, lift_off=lift_off, correction=correction,
-                               gripped_steps=gripped, drop=drop, ramp_weight=ramp)
+                               gripped_steps=gripped, drop=drop, ramp_weight=ramp,
+                               ramp_gripped=ramp_gripped, ramp_penetration=deepest)
 
 
 def main(argv: list[str] | None = None) -> int:
