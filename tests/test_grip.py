@@ -43,7 +43,7 @@ def test_refinement_bookkeeping_where_nothing_grips(lifted_demo):
     # its state is the simulator's, and it ends in a closing of the grasp like the others
     assert report.ramp_weight[1] == 0.5 and np.isnan(report.ramp_weight[[0, *range(2, 8)]]).all()
     assert report.ramp_gripped == 0 and report.ramp_penetration >= 0
-    assert np.isnan(report.drop[:2]).all() and (report.drop[2:] == 0).all()
+    assert np.isnan(report.lag[:2]).all() and np.isinf(report.lag[2:]).all()   # never held
     # the object's poses are the demonstration's; the arm is where it was before the
     # approach, and within its tracking lag and settling sag (1 cm, 0.02 rad) after it
     np.testing.assert_array_equal(refined.object_pose, original.object_pose)

@@ -23,9 +23,15 @@ Method (deterministic given ``seed``), on the ADROIT hand in the task's scene:
    the object pinned at the frame's pose for ``settle_steps`` while the fingers servo to the
    *closure targets* (flexion joints of the four fingers at their upper limits; the thumb at
    the IK pose plus ``thumb_squeeze`` times the penetration penalty's push-out, i.e. toward
-   the human's thumb inside the object), then released for ``hold_steps``. Its score is the
-   number of gripped steps of the hold, minus ``drop_cost`` per metre the object fell, minus
-   ``change_cost`` per unit of change from the previous correction (1 cm or 0.1 rad = 1).
+   the human's thumb inside the object), then released for ``hold_steps`` while the arm
+   carries on along the demonstration (its IK arm poses of the next frames, in the
+   demonstration's time, plus the correction; the fingers keep their closure targets). Its
+   score is the number of gripped steps of the hold, minus ``lag_cost`` per metre the object
+   fell behind the demonstration's (the largest distance between the two during the hold),
+   minus ``change_cost`` per unit of change from the previous correction (1 cm or 0.1 rad =
+   1). Why carry: a hold with the arm at rest passed grasps that the lift shakes loose; on the
+   mustard sample, an open-loop replay of such states dropped the bottle from every frame
+   before 78 and kept it from every frame after.
 3. The frame's refined state is the hand at the end of the settle (fingers on the object,
    with the simulator's velocities there) with the object at the frame's pose, at rest as it
    was tested; its targets are the corrected arm pose and the closure targets. A frame where
@@ -82,7 +88,7 @@ class GripConfig:
     lead_frames: int = 5
     lift: float = 0.01               # m above the start height that marks lift-off
     ramp_frames: int = 10            # simulated approach frames before the segment
-    drop_cost: float = 100.0         # score per m the object fell during the hold
+    lag_cost: float = 100.0          # score per m the object fell behind the demonstration
     change_cost: float = 1.0         # score per unit of correction change (see _UNIT)
     seed: int = 0
 
@@ -109,7 +115,7 @@ class GripReport:
     correction: np.ndarray         # (T, 6) added to the arm joints (ramp and segment)
     ramp_weight: np.ndarray        # (T,) share of the first correction in the ramp, nan elsewhere
     gripped_steps: np.ndarray      # (T,) of the hold test, -1 outside the segment
-    drop: np.ndarray               # (T,) m the object fell during it, nan outside the segment
+    lag: np.ndarray                # (T,) m the object fell behind the demo's in it, nan outside
     ramp_gripped: int              # gripped steps when the simulated approach closes the grasp
     ramp_penetration: float        # m, deepest hand-object penetration in the approach states
 
@@ -140,9 +146,9 @@ def grasp_segment(object_z: np.ndarray, lead_frames: int, lift: float) -> tuple[
 
 @dataclass(frozen=True)
 class _Trial:
-    score: float            # gripped steps minus the drop cost (not the change cost)
+    score: float            # gripped steps minus the lag cost (not the change cost)
     gripped: int            # steps of the hold the object stayed gripped
-    drop: float             # m the object fell during the hold
+    lag: float              # m the object fell behind the demonstration's during the hold
     qpos: np.ndarray        # the settled hand
     qvel: np.ndarray
     target: np.ndarray      # the closure targets
@@ -165,6 +171,7 @@ class _Trials:
                               if n[:2] in ("FF", "MF", "RF", "LF") and n[-1] in "012"])
         self.thumb = np.array([i for i, n in enumerate(names) if n.startswith("TH")])
         self.upper = m.actuator_ctrlrange[:, 1].copy()   # gym order, as the joints
+        self.steps_per_frame = 1.0 / (result.fps * m.opt.timestep * FRAME_SKIP)
 
     def closure_targets(self, t: int, q: np.ndarray) -> np.ndarray:
         r = self.result
@@ -182,38 +189,53 @@ class _Trials:
         self.env.reset(seed=0, options={"start": {
             "hand_qpos": q, "hand_qvel": np.zeros_like(q), "object_pose": pose,
             "object_vel": np.zeros(6)}})
-        return self._close_and_hold(pose, self.closure_targets(t, q))
+        return self._close_and_hold(t, self.closure_targets(t, q), correction)
 
-    def _close_and_hold(self, pose: np.ndarray, target: np.ndarray) -> _Trial:
-        """Close on the object pinned at ``pose`` for ``settle_steps``, then release it."""
-        env, cfg = self.env, self.config
+    def _along(self, values: np.ndarray, u: float) -> np.ndarray:
+        """``values`` (per frame) at fractional frame ``u``, held at the last frame."""
+        k = min(int(u), len(values) - 1)
+        if k + 1 >= len(values):
+            return values[-1]
+        return values[k] + (u - k) * (values[k + 1] - values[k])
+
+    def _close_and_hold(self, t: int, target: np.ndarray, correction: np.ndarray) -> _Trial:
+        """Close on the object pinned at frame ``t``'s pose for ``settle_steps``, then release
+        it and carry it along the demonstration for ``hold_steps``."""
+        env, cfg, r = self.env, self.config, self.result
         task, d = env.task, env.data
+        pose = r.object_pose[t]
         action = env.action_for_targets(target)
         for _ in range(cfg.settle_steps):
             env.step(action)
             self._pin(pose)
         settled_q, settled_v = env.hand_qpos(), env.hand_qvel()
-        gripped, lowest = 0, float(pose[2])
+        gripped, lag = 0, 0.0
         if task.held(d):
-            for _ in range(cfg.hold_steps):
-                env.step(action)
+            carry = target.copy()
+            for n in range(1, cfg.hold_steps + 1):
+                u = t + n / self.steps_per_frame
+                carry[ARM] = self._along(r.hand_qpos[:, ARM], u) + correction
+                env.step(env.action_for_targets(carry))
                 gripped += bool(task.held(d))
-                lowest = min(lowest, float(task.positions(d)[0][2]))
-        drop = float(pose[2]) - lowest
-        return _Trial(gripped - cfg.drop_cost * drop, gripped, drop, settled_q, settled_v, target)
+                demo_pos = self._along(r.object_pose[:, :3], u)
+                lag = max(lag, float(np.linalg.norm(task.positions(d)[0] - demo_pos)))
+        else:
+            lag = float("inf")
+        return _Trial(gripped - cfg.lag_cost * min(lag, 1.0), gripped, lag, settled_q,
+                      settled_v, target)
 
     def _pin(self, pose: np.ndarray) -> None:
         self.env.task.set_object_state(self.env.model, self.env.data, pose, None)
         mujoco.mj_forward(self.env.model, self.env.data)
 
-    def approach(self, start: int, first: int, targets: np.ndarray
+    def approach(self, start: int, first: int, targets: np.ndarray, correction: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, float, _Trial]:
         """Servo from frame ``start``'s IK state through ``targets`` (frames start..first),
         in the demonstration's time, the object pinned at each frame's pose. Returns the hand
         (qpos, qvel) at frames start+1..first-1, the deepest penetration there, and the trial
         of closing the grasp at the end."""
         env, r = self.env, self.result
-        steps_per_frame = 1.0 / (r.fps * env.model.opt.timestep * FRAME_SKIP)
+        steps_per_frame = self.steps_per_frame
         env.reset(seed=0, options={"start": {
             "hand_qpos": r.hand_qpos[start], "hand_qvel": r.hand_qvel[start],
             "object_pose": r.object_pose[start], "object_vel": np.zeros(6)}})
@@ -231,7 +253,7 @@ class _Trials:
                 deepest = max(deepest, env.task.hand_penetration(env.data))
         shape = (-1, len(JOINT_NAMES))
         return (np.array(qpos).reshape(shape), np.array(qvel).reshape(shape), deepest,
-                self._close_and_hold(r.object_pose[first], targets[-1]))
+                self._close_and_hold(first, targets[-1], correction))
 
     def close(self) -> None:
         self.env.close()
@@ -249,7 +271,7 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
     object_vel = r.object_vel.copy()
     correction = np.zeros((n, 6))
     gripped = np.full(n, -1, dtype=int)
-    drop = np.full(n, np.nan)
+    lag = np.full(n, np.nan)
     ramp = np.full(n, np.nan)
     trials = _Trials(path, r, config)
     try:
@@ -273,7 +295,7 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
                 assert fallback is not None
                 best = fallback
             _, prev, trial = best
-            correction[t], gripped[t], drop[t] = prev, trial.gripped, trial.drop
+            correction[t], gripped[t], lag[t] = prev, trial.gripped, trial.lag
             qpos[t], qvel[t], targets[t] = trial.qpos, trial.qvel, trial.target
             object_vel[t] = 0.0          # as tested: pinned, then released at rest
             if progress is not None:
@@ -285,7 +307,8 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
             weight = (frames - start) / (first - start)
             plan = np.vstack([r.hand_qpos[start:first], targets[first]])
             plan[:-1, ARM] += weight[:-1, None] * correction[first]
-            ramp_q, ramp_v, deepest, closing = trials.approach(start, first, plan)
+            ramp_q, ramp_v, deepest, closing = trials.approach(start, first, plan,
+                                                               correction[first])
             inner = frames[1:-1]
             qpos[inner], qvel[inner], targets[inner] = ramp_q, ramp_v, plan[1:-1]
             object_vel[inner] = 0.0
@@ -297,7 +320,7 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
     refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, object_vel=object_vel,
                                   hand_targets=targets)
     return refined, GripReport(first_frame=first, lift_off=lift_off, correction=correction,
-                               gripped_steps=gripped, drop=drop, ramp_weight=ramp,
+                               gripped_steps=gripped, lag=lag, ramp_weight=ramp,
                                ramp_gripped=ramp_gripped, ramp_penetration=deepest)
 
 
