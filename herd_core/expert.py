@@ -634,12 +634,7 @@ def _gripped(retarget_path: Path, folder: Path, trials: int) -> Path:
     if out.is_file():
         return out
     refined, report = refine_grip(retarget_path, GripConfig(trials=trials))
-    atomic_write_json(folder / "grip.json", {
-        "summary": report.summary(), "first_frame": report.first_frame,
-        "lift_off": report.lift_off, "gripped_steps": report.gripped_steps.tolist(),
-        "correction": report.correction.round(6).tolist(),
-        "ramp_gripped": report.ramp_gripped, "ramp_penetration": report.ramp_penetration,
-        "ramp_weight": [None if np.isnan(w) else float(w) for w in report.ramp_weight]})
+    atomic_write_json(folder / "grip.json", report.to_json())
     tmp = folder / (GRIP_FILE + ".tmp.npz")
     refined.save(tmp)
     tmp.replace(out)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -59,5 +61,7 @@ def test_refinement_bookkeeping_where_nothing_grips(lifted_demo):
     ff2 = 9                                                  # FFJ2 in gym order
     assert (refined.hand_targets[2:, ff2] == 1.6).all() and not refined.hand_targets[:2].any()
     assert "gripped after release on 0 of 6 frames" in report.summary()
+    saved = json.loads(json.dumps(report.to_json()))
+    assert saved["gripped_steps"] == report.gripped_steps.tolist() and saved["lag"][2] is None
     again, _ = refine_grip(path, cfg)
     np.testing.assert_array_equal(again.hand_qpos, refined.hand_qpos)

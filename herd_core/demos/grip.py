@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,6 +132,17 @@ class GripReport:
                 f"{1000 * shift[:, :3].max():.0f} mm and {shift[:, 3:].max():.2f} rad; the "
                 f"simulated approach grips for {self.ramp_gripped} steps "
                 f"(penetration up to {1000 * self.ramp_penetration:.1f} mm)")
+
+
+    def to_json(self) -> dict:
+        """The report as JSON values (``grip.json`` of an expert run, ``--report`` here)."""
+        return {"summary": self.summary(), "first_frame": self.first_frame,
+                "lift_off": self.lift_off, "gripped_steps": self.gripped_steps.tolist(),
+                "lag": [None if not np.isfinite(x) else round(float(x), 6) for x in self.lag],
+                "correction": self.correction.round(6).tolist(),
+                "ramp_gripped": self.ramp_gripped,
+                "ramp_penetration": self.ramp_penetration,
+                "ramp_weight": [None if np.isnan(w) else float(w) for w in self.ramp_weight]}
 
 
 def grasp_segment(object_z: np.ndarray, lead_frames: int, lift: float) -> tuple[int, int]:
@@ -333,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=GripConfig.trials)
     p.add_argument("--first-trials", type=int, default=GripConfig.first_trials)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--report", type=Path, help="also write the report here (JSON)")
     args = p.parse_args(argv)
     if not args.demo.is_file():
         p.error(f"demonstration not found: {args.demo}")
@@ -343,6 +356,8 @@ def main(argv: list[str] | None = None) -> int:
 
     refined, report = refine_grip(args.demo, cfg, progress)
     refined.save(args.out)
+    if args.report is not None:
+        args.report.write_text(json.dumps(report.to_json(), indent=1))
     print(report.summary())
     return 0
 
