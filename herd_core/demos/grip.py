@@ -344,12 +344,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="where to write the refined .npz")
     p.add_argument("--trials", type=int, default=GripConfig.trials)
     p.add_argument("--first-trials", type=int, default=GripConfig.first_trials)
+    p.add_argument("--hold-steps", type=int, default=GripConfig.hold_steps)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--report", type=Path, help="also write the report here (JSON)")
     args = p.parse_args(argv)
     if not args.demo.is_file():
         p.error(f"demonstration not found: {args.demo}")
-    cfg = GripConfig(trials=args.trials, first_trials=args.first_trials, seed=args.seed)
+    cfg = GripConfig(trials=args.trials, first_trials=args.first_trials,
+                     hold_steps=args.hold_steps, seed=args.seed)
 
     def progress(t: int, first: int, n: int, steps: int) -> None:
         print(f"frame {t} ({t - first + 1}/{n - first}): gripped {steps} steps", flush=True)
