@@ -46,14 +46,19 @@ def test_refinement_bookkeeping_where_nothing_grips(lifted_demo):
     assert report.ramp_weight[1] == 0.5 and np.isnan(report.ramp_weight[[0, *range(2, 8)]]).all()
     assert report.ramp_gripped == 0 and report.ramp_penetration >= 0
     assert np.isnan(report.lag[:2]).all() and np.isinf(report.lag[2:]).all()   # never held
-    # the object's poses are the demonstration's; the arm is where it was before the
-    # approach, and within its tracking lag and settling sag (1 cm, 0.02 rad) after it
-    np.testing.assert_array_equal(refined.object_pose, original.object_pose)
+    # the object's poses are the demonstration's up to the first grasp; after it they are the
+    # carry's, where nothing lifts the object: it stays on the table (the demo lifts it 2 cm)
+    np.testing.assert_array_equal(refined.object_pose[:3], original.object_pose[:3])
+    assert report.carried_frames == 0
+    np.testing.assert_allclose(refined.object_pose[3:, :3], original.object_pose[:1, :3].repeat(5, 0),
+                               atol=0.005)
+    # the arm is where it was before the approach, and within its tracking lag and settling
+    # sag (1 cm, 0.02 rad) after it
     np.testing.assert_array_equal(refined.hand_qpos[0], original.hand_qpos[0])
     np.testing.assert_array_equal(refined.hand_qvel[0], original.hand_qvel[0])
     assert not refined.hand_qpos[1].tolist() == original.hand_qpos[1].tolist()
-    # the simulated states carry the simulator's velocities and the object rests where pinned
-    assert not refined.object_vel[1:].any()
+    # the simulated states carry the simulator's velocities; the object rests where pinned
+    assert not refined.object_vel[1:3].any()
     np.testing.assert_array_equal(refined.object_vel[0], original.object_vel[0])
     np.testing.assert_allclose(refined.hand_qpos[:, :6], original.hand_qpos[:, :6], atol=0.02)
     assert refined.hand_targets is not None and refined.hand_targets.shape == (8, 30)

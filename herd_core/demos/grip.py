@@ -32,10 +32,16 @@ Method (deterministic given ``seed``), on the ADROIT hand in the task's scene:
    1). Why carry: a hold with the arm at rest passed grasps that the lift shakes loose; on the
    mustard sample, an open-loop replay of such states dropped the bottle from every frame
    before 78 and kept it from every frame after.
-3. The frame's refined state is the hand at the end of the settle (fingers on the object,
-   with the simulator's velocities there) with the object at the frame's pose, at rest as it
-   was tested; its targets are the corrected arm pose and the closure targets. A frame where
-   no candidate grips keeps the previous correction and is reported as not gripped.
+3. The segment's first state is the chosen candidate's hand at the end of the settle, the
+   object at rest at the frame's pose. The later states are one simulated carry from there,
+   the object free: the arm servos through the IK poses plus each frame's chosen correction
+   (a frame where no candidate grips keeps the previous one), the fingers keep the first
+   frame's closure targets; each frame's state is the simulator's (hand and object) at its
+   time, and its targets are the corrected arm pose and those closure targets. Why one carry:
+   states refined frame by frame, each a grasp settled on its own, did not join up. On the
+   mustard sample an open-loop replay of them dropped the bottle from every frame before 74
+   (held 82-117 steps); replayed from any frame of the carry, the bottle is held for 196-200
+   of 200 steps and reaches the target from every frame from 69 on.
 4. The approach into the grasp is simulated, not interpolated: from the IK state of frame
    ``first - ramp_frames - 1``, the hand servos to targets that move, frame by frame in the
    demonstration's time (about 3.3 env steps a frame at 30 fps), through the IK states (with
@@ -54,9 +60,10 @@ Method (deterministic given ``seed``), on the ADROIT hand in the task's scene:
    start), so every refined state carries the simulator's velocities instead.
 
 The result is a :class:`RetargetResult` with the refined ``hand_qpos`` and
-``hand_qvel`` from step 4 on, and ``hand_targets``; the object's poses are unchanged (its
-velocities are zero where it was pinned), so task names ``ycb:<object>@FILE`` of the IK result
-and of the refined one are the same task.
+``hand_qvel`` from step 4 on, and ``hand_targets``; the object's states are the simulated carry's
+after the first grasp (zero velocity where it was pinned). A run defines its task by the IK
+result (``ycb:<object>@retarget.npz``: the demonstration's first and last object poses), so the
+refined file gives starting states and demonstration actions, not the goal.
 """
 
 from __future__ import annotations
@@ -119,6 +126,7 @@ class GripReport:
     lag: np.ndarray                # (T,) m the object fell behind the demo's in it, nan outside
     ramp_gripped: int              # gripped steps when the simulated approach closes the grasp
     ramp_penetration: float        # m, deepest hand-object penetration in the approach states
+    carried_frames: int = 0        # frames after the first grasp where the carry grips
 
     def summary(self) -> str:
         seg = self.gripped_steps[self.first_frame:]
@@ -130,6 +138,8 @@ class GripReport:
                 f"frames ({full} for the whole hold); median gripped steps "
                 f"{float(np.median(seg)):.0f}; arm correction up to "
                 f"{1000 * shift[:, :3].max():.0f} mm and {shift[:, 3:].max():.2f} rad; the "
+                f"carry from frame {self.first_frame} grips on {self.carried_frames} of "
+                f"{seg.size - 1} frames; the "
                 f"simulated approach grips for {self.ramp_gripped} steps "
                 f"(penetration up to {1000 * self.ramp_penetration:.1f} mm)")
 
@@ -140,7 +150,7 @@ class GripReport:
                 "lift_off": self.lift_off, "gripped_steps": self.gripped_steps.tolist(),
                 "lag": [None if not np.isfinite(x) else round(float(x), 6) for x in self.lag],
                 "correction": self.correction.round(6).tolist(),
-                "ramp_gripped": self.ramp_gripped,
+                "carried_frames": self.carried_frames, "ramp_gripped": self.ramp_gripped,
                 "ramp_penetration": self.ramp_penetration,
                 "ramp_weight": [None if np.isnan(w) else float(w) for w in self.ramp_weight]}
 
@@ -267,6 +277,40 @@ class _Trials:
         return (np.array(qpos).reshape(shape), np.array(qvel).reshape(shape), deepest,
                 self._close_and_hold(first, targets[-1], correction))
 
+    def carry(self, first: int, start_q: np.ndarray, start_v: np.ndarray,
+              closure: np.ndarray, correction: np.ndarray) -> dict[str, np.ndarray]:
+        """One rollout from frame ``first``'s grasp to the last frame, the object free: the arm
+        servos through the IK poses plus each frame's correction, the fingers keep the first
+        frame's closure targets. Frame by frame (first+1 ..): the hand's and the object's states,
+        the targets, and whether the object is gripped."""
+        env, r = self.env, self.result
+        task, m, d = env.task, env.model, env.data
+        n = r.length
+        env.reset(seed=0, options={"start": {
+            "hand_qpos": start_q, "hand_qvel": start_v, "object_pose": r.object_pose[first],
+            "object_vel": np.zeros(6)}})
+        at = {int(round((k - first) * self.steps_per_frame)): k for k in range(first + 1, n)}
+        out = {key: [] for key in ("hand_qpos", "hand_qvel", "object_pose", "object_vel",
+                                   "targets", "gripped")}
+        target, twist = closure.copy(), np.empty(6)
+        for step in range(1, max(at, default=0) + 1):
+            u = first + step / self.steps_per_frame
+            target[ARM] = self._along(r.hand_qpos[:, ARM], u) + correction[min(int(u), n - 1)]
+            env.step(env.action_for_targets(target))
+            k = at.get(step)
+            if k is None:
+                continue
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, task.obj_body, twist, 0)
+            frame_target = closure.copy()
+            frame_target[ARM] = r.hand_qpos[k, ARM] + correction[k]
+            out["hand_qpos"].append(env.hand_qpos())
+            out["hand_qvel"].append(env.hand_qvel())
+            out["object_pose"].append(np.concatenate([d.xpos[task.obj_body], d.xquat[task.obj_body]]))
+            out["object_vel"].append(np.concatenate([twist[3:], twist[:3]]))   # linear, angular
+            out["targets"].append(frame_target)
+            out["gripped"].append(bool(task.held(d)))
+        return {key: np.array(v) for key, v in out.items()}
+
     def close(self) -> None:
         self.env.close()
 
@@ -280,7 +324,7 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
     n = r.length
     rng = np.random.default_rng(config.seed)
     qpos, qvel, targets = r.hand_qpos.copy(), r.hand_qvel.copy(), r.targets.copy()
-    object_vel = r.object_vel.copy()
+    object_pose, object_vel = r.object_pose.copy(), r.object_vel.copy()
     correction = np.zeros((n, 6))
     gripped = np.full(n, -1, dtype=int)
     lag = np.full(n, np.nan)
@@ -312,6 +356,14 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
             object_vel[t] = 0.0          # as tested: pinned, then released at rest
             if progress is not None:
                 progress(t, first, n, int(gripped[t]))
+        # the segment's states are one carry from its first grasp (see the module doc, 3)
+        carried = trials.carry(first, qpos[first], qvel[first], targets[first], correction)
+        rest = np.arange(first + 1, n)
+        if rest.size:
+            qpos[rest], qvel[rest] = carried["hand_qpos"], carried["hand_qvel"]
+            object_pose[rest], object_vel[rest] = carried["object_pose"], carried["object_vel"]
+            targets[rest] = carried["targets"]
+        carried_frames = int(carried["gripped"].sum()) if rest.size else 0
         ramp_gripped, deepest = 0, 0.0
         start = max(0, first - config.ramp_frames - 1)
         if first > start:        # the approach: from start's IK state into the first grasp
@@ -329,11 +381,12 @@ def refine_grip(retarget_path: str | Path, config: GripConfig = GripConfig(),
             ramp_gripped = closing.gripped
     finally:
         trials.close()
-    refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, object_vel=object_vel,
-                                  hand_targets=targets)
+    refined = dataclasses.replace(r, hand_qpos=qpos, hand_qvel=qvel, object_pose=object_pose,
+                                  object_vel=object_vel, hand_targets=targets)
     return refined, GripReport(first_frame=first, lift_off=lift_off, correction=correction,
                                gripped_steps=gripped, lag=lag, ramp_weight=ramp,
-                               ramp_gripped=ramp_gripped, ramp_penetration=deepest)
+                               ramp_gripped=ramp_gripped, ramp_penetration=deepest,
+                               carried_frames=carried_frames)
 
 
 def main(argv: list[str] | None = None) -> int:
