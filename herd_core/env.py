@@ -80,6 +80,10 @@ class HerdEnv(gym.Env):
         # α = 0; a 1:1 reading of the command moved it 2.5 × less.
         self._arm_dadr = self._hand_dadr[self._arm_slice]
         self._arm_source_range = m.jnt_range[self._adroit_arm_jnt].copy()
+        arm_bias = self._servo_bias[self._arm_slice]
+        self._arm_servo = arm_bias != 0
+        self._arm_gain = self._servo_gain[self._arm_slice].copy()
+        self._arm_bias = np.where(self._arm_servo, arm_bias, 1.0)   # divisor, 1 where no servo
         self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
         self.controller: EndEffectorController | None = None
         if asm is None:   # the ADROIT hand alone: its arm joints are actuated as in gym
@@ -146,10 +150,8 @@ class HerdEnv(gym.Env):
 
     def _arm_rest(self, ctrl: np.ndarray, load: np.ndarray) -> np.ndarray:
         """Where the source robot's arm servos come to rest under ``load``, in its ranges."""
-        sl, src = self._arm_slice, self._arm_source_range
-        gain, bias = self._servo_gain[sl], self._servo_bias[sl]
-        servo = bias != 0
-        q = np.where(servo, (load - gain * ctrl) / np.where(servo, bias, 1), ctrl)
+        src = self._arm_source_range
+        q = np.where(self._arm_servo, (load - self._arm_gain * ctrl) / self._arm_bias, ctrl)
         return np.minimum(np.maximum(q, src[:, 0]), src[:, 1])
 
     def action_for_targets(self, q: np.ndarray) -> np.ndarray:

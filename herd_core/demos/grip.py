@@ -265,9 +265,7 @@ class _Trials:
         qpos, qvel, deepest = [], [], 0.0
         for n in range(1, int(round((first - start) * steps_per_frame)) + 1):
             u = min(n / steps_per_frame, first - start)      # frames since start
-            k = min(int(u), first - start - 1)
-            target = targets[k] + (u - k) * (targets[k + 1] - targets[k])
-            env.step(env.action_for_targets(target))
+            env.step(env.action_for_targets(self._along(targets, u)))
             self._pin(r.object_pose[start + int(round(u))])
             if n in at:
                 qpos.append(env.hand_qpos())
