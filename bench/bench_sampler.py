@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.sampler import Sampler, policy_mean_rowwise
+from herd_core.sampler import Sampler
 from herd_core.tasks import FRAME_SKIP, HORIZON
 
 TASK, ROBOT = "door", "sawyer"
@@ -56,7 +56,7 @@ def record_controls(env, policy, seeds, sampler_seed: int) -> list[tuple[int, np
         obs, _ = env.reset(seed=int(seed))
         ctrls = np.empty((HORIZON, env.model.nu))
         for t in range(HORIZON):
-            a = policy_mean_rowwise(policy, obs[None])[0]
+            a = policy.mean_rowwise(obs[None])[0]
             a = a + std * rng.standard_normal(a.shape)
             obs, *_ = env.step(a)
             ctrls[t] = env.data.ctrl   # what mj_step saw during that env step

@@ -149,16 +149,20 @@ class EndEffectorController:
         self._home_inv = _rigid_inv(self._home)
         self._m_inv = _rigid_inv(_homogeneous(*self.mount_on_flange))
 
-    def flange_target(self, q_cmd: np.ndarray, q_servo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """E* = H·T(q_cmd)·T(q_servo)⁻¹·M⁻¹ (see the module docstring), as (p, R)."""
+    def flange_target(self, q_cmd: np.ndarray, q_servo: np.ndarray,
+                      wrist_shift=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """E* = H·T(q_cmd)·S·T(q_servo)⁻¹·M⁻¹ (see the module docstring), as (p, R); S is the
+        translation by ``wrist_shift`` in the forearm frame."""
         kin = self.arm_kin
-        e = self._home @ kin.matrix(q_cmd) @ _rigid_inv(kin.matrix(q_servo)) @ self._m_inv
+        t_cmd = kin.matrix(q_cmd)
+        t_cmd[:3, 3] += t_cmd[:3, :3] @ np.asarray(wrist_shift, dtype=np.float64)
+        e = self._home @ t_cmd @ _rigid_inv(kin.matrix(q_servo)) @ self._m_inv
         return e[:3, 3], e[:3, :3]
 
     def joint_targets(self, data: mujoco.MjData, q_cmd: np.ndarray, q_servo: np.ndarray,
-                      ranges: np.ndarray) -> np.ndarray:
+                      ranges: np.ndarray, wrist_shift=(0.0, 0.0, 0.0)) -> np.ndarray:
         """One DLS step from the current arm posture toward E*, clipped to ``ranges`` (n, 2)."""
-        p_star, r_star = self.flange_target(q_cmd, q_servo)
+        p_star, r_star = self.flange_target(q_cmd, q_servo, wrist_shift)
         b = self.flange_body
         err = np.empty(6)
         err[:3] = p_star - data.xpos[b]
@@ -180,9 +184,13 @@ class EndEffectorController:
         q = data.qpos[self.arm_qpos] + dq
         return np.minimum(np.maximum(q, ranges[:, 0]), ranges[:, 1])
 
-    def effective_arm_q(self, data: mujoco.MjData, forearm_body: int) -> np.ndarray:
-        """T⁻¹(H⁻¹·X): the ADROIT arm coordinates of the forearm's actual world pose."""
+    def effective_arm_q(self, data: mujoco.MjData, forearm_body: int,
+                        wrist_shift=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """T⁻¹(H⁻¹·X·S⁻¹): the ADROIT arm coordinates that put the source robot's wrist where
+        the forearm X (S: ``wrist_shift``, see :meth:`flange_target`) has it now."""
         h = self._home_inv
-        r = h[:3, :3] @ data.xmat[forearm_body].reshape(3, 3)
-        p = h[:3, :3] @ data.xpos[forearm_body] + h[:3, 3]
+        x_r = data.xmat[forearm_body].reshape(3, 3)
+        x_p = data.xpos[forearm_body] - x_r @ np.asarray(wrist_shift, dtype=np.float64)
+        r = h[:3, :3] @ x_r
+        p = h[:3, :3] @ x_p + h[:3, 3]
         return self.arm_kin.coordinates(p, r)

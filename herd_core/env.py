@@ -94,6 +94,11 @@ class HerdEnv(gym.Env):
         self._servo_act = np.array([m.actuator(s.actuator).id for s in asm.gripper.servos if s.actuator])
         self._servo_sign = np.array([s.close_sign for s in asm.gripper.servos if s.actuator])
         self._forearm = m.body("forearm").id
+        # The arm command and observation are about the wrist, not the forearm: as arm_length
+        # closes the wrist offset (0.396 m at α = 0) the wrist would otherwise move 0.12 m
+        # toward the elbow at α = 0.3 for the same command; the robot makes up the difference.
+        self._wrist = m.body("wrist").id
+        self._wrist_source = np.array(self.space["arm_length"].binding("body", "wrist", "pos").source)
         self.controller = EndEffectorController(
             model=m, arm_kin=AdroitArmKinematics(self.task.arm_joints),
             mount_home=asm.mount_home, mount_on_flange=asm.mount_on_flange,
@@ -222,17 +227,22 @@ class HerdEnv(gym.Env):
         arm_rng = m.jnt_range[self._adroit_arm_jnt]
         arm_servo = np.minimum(np.maximum(arm_cmd, arm_rng[:, 0]), arm_rng[:, 1])
         d.ctrl[self._robot_act] = self.controller.joint_targets(
-            d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt])
+            d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt], self._wrist_shift())
         if self._servo_act.size:
             grasp = float(a[self._grasp_idx].sum()) / self._grasp_idx.size
             rng = m.actuator_ctrlrange[self._servo_act]
             lo, hi = rng[:, 0], rng[:, 1]
             d.ctrl[self._servo_act] = 0.5 * (lo + hi) + self._servo_sign * grasp * (0.5 * (hi - lo))
 
+    def _wrist_shift(self) -> np.ndarray:
+        """How far the wrist has moved in the forearm frame from the source robot's place."""
+        return self._wrist_source - self.model.body_pos[self._wrist]
+
     def _observe(self) -> np.ndarray:
         hand_q = self.data.qpos[self._hand_qadr].copy()
         if self.controller is not None:
-            hand_q[self._arm_slice] = self.controller.effective_arm_q(self.data, self._forearm)
+            hand_q[self._arm_slice] = self.controller.effective_arm_q(
+                self.data, self._forearm, self._wrist_shift())
         return self.task.observe(self.model, self.data, hand_q)
 
     def render(self):

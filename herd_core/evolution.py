@@ -35,7 +35,8 @@ _KINDS = {
 # MjSpec attribute → model field suffix, where they differ
 _MODEL_ATTR = {"ipos": "ipos", "inertia": "inertia", "pos": "pos", "quat": "quat", "mass": "mass",
                "size": "size", "range": "range", "ctrlrange": "ctrlrange", "gravcomp": "gravcomp",
-               "armature": "armature"}
+               "armature": "armature", "gainprm": "gainprm", "biasprm": "biasprm",
+               "forcerange": "forcerange"}
 _SPEC_KIND = {"dof": "joint"}
 
 
@@ -52,7 +53,8 @@ class FieldBinding:
     # MjSpec value = model value + spec_offset. Only mesh geoms need it: the compiler moves a
     # mesh geom's frame to the mesh's centre, a constant offset from the authored position.
     spec_offset: tuple[float, ...] | None = None
-    # Interpolate the logarithm (θ = log value): for quantities spanning orders of magnitude.
+    # Interpolate the logarithm of the magnitude (θ = sign·exp(...)): for quantities spanning
+    # orders of magnitude; source and target must be nonzero and of one sign.
     log: bool = False
 
     def __post_init__(self) -> None:
@@ -60,6 +62,9 @@ class FieldBinding:
             raise ValueError(f"unknown element kind {self.kind!r}")
         if not (len(self.index) == len(self.source) == len(self.target)):
             raise ValueError(f"{self}: index, source and target lengths differ")
+        if self.log and any(s * t <= 0 for s, t in zip(self.source, self.target, strict=True)):
+            raise ValueError(f"{self}: a log-scale binding needs nonzero source and target of "
+                             "one sign")
 
     @property
     def model_field(self) -> str:
@@ -69,8 +74,8 @@ class FieldBinding:
         # The same expression as the in-place writer (src + α·span), so both paths agree to the bit.
         s, t = np.asarray(self.source, dtype=np.float64), np.asarray(self.target, dtype=np.float64)
         if self.log:
-            ls = np.log(s)
-            return np.exp(ls + a * (np.log(t) - ls))
+            ls = np.log(np.abs(s))
+            return np.sign(s) * np.exp(ls + a * (np.log(np.abs(t)) - ls))
         return s + a * (t - s)
 
     def describe(self) -> str:
@@ -114,6 +119,13 @@ class EvolutionParameter:
     theta_target: float              # θ_T
     bindings: tuple[FieldBinding, ...] = field(repr=False)
     switches: tuple[SwitchBinding, ...] = field(default=(), repr=False)
+
+    def binding(self, kind: str, name: str, attr: str) -> FieldBinding:
+        """The binding of one model field of this parameter (KeyError if it has none)."""
+        for b in self.bindings:
+            if (b.kind, b.name, b.attr) == (kind, name, attr):
+                return b
+        raise KeyError(f"{self.name} does not bind {kind} {name!r} {attr}")
 
     def theta(self, a: float) -> float:
         return (1.0 - a) * self.theta_source + a * self.theta_target
@@ -246,10 +258,12 @@ class InPlaceEvolver:
                     src.append(s)
                     tgt.append(t)
         self._writes = []
+        self._signs: dict[str, np.ndarray] = {}
         for (name, log), (f, p, s, t) in groups.items():
             src, tgt = np.array(s), np.array(t)
             if log:
-                src, tgt = np.log(src), np.log(tgt)
+                self._signs[name] = np.sign(src)
+                src, tgt = np.log(np.abs(src)), np.log(np.abs(tgt))
             self._writes.append((name, log, np.array(f), np.array(p), src, tgt - src))
         quat_rows = {int(f) // 4 for name, _, fl, *_ in self._writes if name == "body_quat" for f in fl}
         self._quat_rows = np.array(sorted(quat_rows), dtype=int)
@@ -270,7 +284,7 @@ class InPlaceEvolver:
         for name, log, flat, params, src, span in self._writes:
             if name == field:
                 value = src + alpha[params] * span
-                out.reshape(-1)[flat] = np.exp(value) if log else value
+                out.reshape(-1)[flat] = self._signs[name] * np.exp(value) if log else value
         return out
 
     def bound_elements(self, field: str) -> set[int]:
@@ -284,7 +298,7 @@ class InPlaceEvolver:
         m = self.model
         for name, log, flat, params, src, span in self._writes:
             value = src + alpha[params] * span
-            getattr(m, name).reshape(-1)[flat] = np.exp(value) if log else value
+            getattr(m, name).reshape(-1)[flat] = self._signs[name] * np.exp(value) if log else value
         for arr, eid, p_idx, sw in self._switches:
             arr[eid] = sw.value(alpha[p_idx])
         if self._quat_rows.size:

@@ -85,10 +85,32 @@ class GaussianMLPPolicy:
                 h = np.tanh(h)
         return h * self.out_scale + self.out_shift
 
+    def mean_rowwise(self, obs: np.ndarray) -> np.ndarray:
+        """``mean`` for a (B, obs_dim) batch, every row rounded as if it were alone.
+
+        Each layer is an elementwise product and a sum over the last (contiguous) axis, which
+        numpy reduces with the same pairwise summation for every row whatever B is; a BLAS gemm
+        does not promise that. Agrees with ``mean`` to rounding (~1e-15). The sampler and
+        ``act`` use it, so an episode is the same bits in a batch of any size or alone."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"mean_rowwise takes a (B, {self.obs_dim}) batch, got shape {obs.shape}")
+        h = (obs - self.in_shift) / (self.in_scale + _EPS)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = np.sum(h[:, None, :] * w[None, :, :], axis=2) + b
+            if i < last:
+                h = np.tanh(h)
+        return h * self.out_scale + self.out_shift
+
     def act(self, obs: np.ndarray, deterministic: bool = True,
             rng: np.random.Generator | None = None) -> np.ndarray:
-        """Action for ``obs``: the mean, or mean + exp(log_std) * N(0, 1) when stochastic."""
-        mu = self.mean(obs)
+        """Action for ``obs``: the mean, or mean + exp(log_std) * N(0, 1) when stochastic.
+
+        One observation (obs_dim,) is rounded exactly as the sampler rounds each of its rows
+        (``mean_rowwise``); a batch goes through ``mean``'s matrix products."""
+        obs = np.asarray(obs, dtype=np.float64)
+        mu = self.mean_rowwise(obs[None])[0] if obs.ndim == 1 else self.mean(obs)
         if deterministic:
             return mu
         if rng is None:

@@ -15,7 +15,7 @@ Determinism. Episode i depends only on (its α, ``seeds[i]``, its noise seed, th
 * stochastic actions draw from ``np.random.default_rng(noise_seeds[i])``, by default
   ``default_rng([sampler.seed, seeds[i]])``: a stream of its own, not the scene's (gymnasium
   seeds the scene with the same integer, and two streams from one seed would be correlated);
-* the policy mean is computed row by row (:func:`policy_mean_rowwise`): a BLAS matrix product
+* the policy mean is computed row by row (``GaussianMLPPolicy.mean_rowwise``): a BLAS matrix product
   may round a row differently depending on the batch size and the row's position, and those
   differ with the number of workers.
 
@@ -127,22 +127,6 @@ class Batch:
         return np.concatenate([np.arange(p.length) for p in self.paths])
 
 
-def policy_mean_rowwise(policy: GaussianMLPPolicy, obs: np.ndarray) -> np.ndarray:
-    """``policy.mean(obs)`` for a (B, obs_dim) batch, every row rounded as if it were alone.
-
-    Each layer is an elementwise product and a sum over the last (contiguous) axis, which
-    numpy reduces with the same pairwise summation for every row whatever B is; a BLAS gemm
-    does not promise that. Agrees with ``policy.mean`` to rounding (~1e-15).
-    """
-    h = (np.asarray(obs, dtype=np.float64) - policy.in_shift) / (policy.in_scale + 1e-8)
-    last = len(policy.weights) - 1
-    for i, (w, b) in enumerate(zip(policy.weights, policy.biases, strict=True)):
-        h = np.sum(h[:, None, :] * w[None, :, :], axis=2) + b
-        if i < last:
-            h = np.tanh(h)
-    return h * policy.out_scale + policy.out_shift
-
-
 @dataclass(frozen=True)
 class _Request:
     """One worker's share of a sample() call (plain arrays: cheap to pickle)."""
@@ -188,7 +172,7 @@ def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
             active = [j for j in range(len(idx)) if not done[j]]
             if not active:
                 break
-            mean = policy_mean_rowwise(policy, np.stack([obs[j] for j in active]))
+            mean = policy.mean_rowwise(np.stack([obs[j] for j in active]))
             for row, j in enumerate(active):
                 a = mean[row]
                 rng = rngs[j]

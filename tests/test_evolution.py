@@ -78,6 +78,15 @@ def test_scalar_alpha_is_the_diagonal():
     assert np.array_equal(space.validate(0.25), np.full(42, 0.25))
 
 
+def test_log_binding_keeps_the_sign():
+    from herd_core.evolution import FieldBinding
+
+    b = FieldBinding("actuator", "a", "biasprm", (1,), (-1000.0,), (-10.0,), log=True)
+    np.testing.assert_allclose([b.value(0.0), b.value(0.5), b.value(1.0)], [[-1000], [-100], [-10]])
+    with pytest.raises(ValueError, match="one sign"):
+        FieldBinding("actuator", "a", "forcerange", (0,), (-1.0,), (1.0,), log=True)
+
+
 def _model_fields(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     out = {}
     for name in dir(model):

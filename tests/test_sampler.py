@@ -13,7 +13,6 @@ from herd_core.sampler import (
     SamplerError,
     _deal,
     _Request,
-    policy_mean_rowwise,
 )
 
 TASK, ROBOT = "door", "sawyer"
@@ -49,11 +48,13 @@ def _same(a, b) -> bool:
 
 def test_rowwise_mean_is_batch_invariant(policy):
     obs = np.random.default_rng(0).standard_normal((7, policy.obs_dim))
-    full = policy_mean_rowwise(policy, obs)
+    full = policy.mean_rowwise(obs)
     for i in range(7):
-        assert np.array_equal(policy_mean_rowwise(policy, obs[i:i + 1])[0], full[i])
-    assert np.array_equal(policy_mean_rowwise(policy, obs[2:5]), full[2:5])
+        assert np.array_equal(policy.mean_rowwise(obs[i:i + 1])[0], full[i])
+    assert np.array_equal(policy.mean_rowwise(obs[2:5]), full[2:5])
     np.testing.assert_allclose(full, policy.mean(obs), rtol=0, atol=1e-12)
+    # act (evaluation, the explorer's replay) rounds a single observation the same way
+    assert np.array_equal(policy.act(obs[3]), full[3])
 
 
 def test_deal_is_balanced_and_covers_every_episode_once():
@@ -113,8 +114,7 @@ def test_each_episode_runs_on_its_own_robot(policy, local):
         rng = np.random.default_rng([local.seed, 9])
         for t in range(H):
             assert np.array_equal(obs, b.paths[i].obs[t])
-            a = policy_mean_rowwise(policy, obs[None])[0]
-            a = a + np.exp(policy.log_std) * rng.standard_normal(a.shape)
+            a = policy.act(obs, deterministic=False, rng=rng)
             assert np.array_equal(a, b.paths[i].act[t])
             obs, *_ = env.step(a)
         assert np.array_equal(obs, b.paths[i].last_obs)

@@ -22,6 +22,49 @@ def test_dapg_expert_at_alpha_zero(shared_data, task, robot):
     assert result.success_rate >= 0.95, str(result)
 
 
+@pytest.mark.parametrize("robot", herd_core.ROBOTS)
+def test_dapg_expert_carries_along_the_diagonal(shared_data, robot):
+    """The untrained door expert still opens the door at α = 0.2·1 (≥ 90 %, 10 episodes).
+
+    This is what the hand-over from the ADROIT arm to the robot must keep: with the robot
+    confined by a 1e4 armature and the command about the forearm, it fell to 25 % (Sawyer) and
+    35 % (Jaco) there."""
+    policy = herd_core.load_dapg_policy(shared_data / "hand_dapg/dapg/policies/door-v0.pickle")
+    result = herd_core.evaluate(policy, "door", robot, 0.2, episodes=10, seed=0)
+    assert result.success_rate >= 0.9, str(result)
+
+
+@pytest.mark.parametrize("robot", herd_core.ROBOTS)
+def test_wrist_stays_put_at_home_and_confinement_servos_weaken(robot):
+    """As the forearm shrinks the robot comes forward, so at the home posture the wrist is
+    where the ADROIT arm holds it for every α; the robot's servos go from 10x herd's
+    robosuite servos at α = 0 to exactly those at α = 1."""
+    from herd_core.assembly.parameters import CONFINEMENT_SERVO_GAIN
+
+    env = herd_core.make_env("door", robot, alpha=0.0)
+    m, d = env.model, env.data
+    wrist = m.body("wrist").id
+    acts = np.array([m.actuator(a).id for a in env.evolvable.assembly.arm.actuators])
+    env.reset(seed=0)
+    at_zero = (d.xpos[wrist].copy(), d.xmat[wrist].copy())
+    strong = (m.actuator_gainprm[acts, 0].copy(), m.actuator_biasprm[acts, 1:3].copy(),
+              m.actuator_forcerange[acts].copy())
+    for alpha in (0.5, 1.0):
+        env.set_alpha(alpha)
+        env.reset(seed=0)
+        np.testing.assert_allclose(d.xpos[wrist], at_zero[0], atol=1e-9)
+        np.testing.assert_allclose(d.xmat[wrist], at_zero[1], atol=1e-9)
+    spec = env.evolvable.assembly.spec
+    for k, name in enumerate(env.evolvable.assembly.arm.actuators):
+        a = spec.actuator(name)
+        np.testing.assert_allclose(m.actuator_gainprm[acts[k], 0], a.gainprm[0], rtol=1e-12)
+        np.testing.assert_allclose(m.actuator_biasprm[acts[k], 1:3], a.biasprm[1:3], rtol=1e-12)
+        np.testing.assert_allclose(m.actuator_forcerange[acts[k]], a.forcerange, rtol=1e-12)
+        np.testing.assert_allclose(strong[0][k], CONFINEMENT_SERVO_GAIN * a.gainprm[0], rtol=1e-12)
+        np.testing.assert_allclose(strong[1][k], CONFINEMENT_SERVO_GAIN * a.biasprm[1:3], rtol=1e-12)
+        np.testing.assert_allclose(strong[2][k], CONFINEMENT_SERVO_GAIN * a.forcerange, rtol=1e-12)
+
+
 @pytest.mark.parametrize("task", herd_core.TASKS)
 def test_observation_matches_gym_at_reset(task):
     import gymnasium as gym
@@ -98,31 +141,32 @@ def test_alpha_one_arm_reaches_and_gripper_closes(robot):
     env = herd_core.make_env("door", robot, alpha=1.0)
     m, d = env.model, env.data
     env.reset(seed=0)
-    forearm = m.body("forearm").id
-    start = d.xpos[forearm].copy()
+    wrist = m.body("wrist").id
+    start = d.xpos[wrist].copy()
     a = np.zeros(env.action_space.shape[0])
-    a[0] = 0.5          # ARTz → +0.3 m along the forearm
-    a[3] = -0.4         # ARRz
+    a[0] = 0.0          # ARTz: the servo rests at +0.25 m along the forearm
+    a[3] = -0.4         # ARRz (a[0] = 0.5 would take the hand into the door at either α)
     for _ in range(120):
         env.step(a)
-    # the forearm goes where the ADROIT arm's servos rest for the command (2.5 × ctrl, less
-    # the sag under the robot's load), as the hand alone would carry it
+    # the wrist goes where the ADROIT arm's servos rest for the command (2.5 × ctrl, less the
+    # sag under the robot's load), as the hand alone would carry it: at α = 1 the forearm has
+    # shrunk to nothing and the robot makes up its 0.396 m
     q_cmd = env._act_mid[:4] + a[:4] * env._act_rng[:4]
-    p_star, _ = env.controller.arm_kin.transform(env._arm_rest(q_cmd, d.qfrc_bias[env._arm_dadr]))
+    p_star, r_star = env.controller.arm_kin.transform(env._arm_rest(q_cmd, d.qfrc_bias[env._arm_dadr]))
     h_pos, h_rot = env.evolvable.assembly.mount_home
-    desired = h_pos + h_rot @ p_star
-    assert np.linalg.norm(d.xpos[forearm] - start) > 0.15, "the end effector did not move"
-    assert np.linalg.norm(d.xpos[forearm] - desired) < 0.02
+    wrist_source = np.array(env.space["arm_length"].binding("body", "wrist", "pos").source)
+    desired = h_pos + h_rot @ (p_star + r_star @ wrist_source)
+    assert np.linalg.norm(d.xpos[wrist] - start) > 0.15, "the end effector did not move"
+    assert np.linalg.norm(d.xpos[wrist] - desired) < 0.02
     source = herd_core.make_env("door", robot, alpha=0.0)
     source.reset(seed=0)
     for _ in range(120):
         source.step(a)
-    # the same action moves the forearm about as far at α = 0 (Sawyer: 0.38 m against 0.50 m;
-    # reading the command 1:1 gave 0.20 m). The rest is sag: the forearm's subtree weighs
-    # 4.9 kg at α = 0 (the ADROIT hand), 0.36 kg at α = 1 (the gripper)
-    moved = np.linalg.norm(d.xpos[forearm] - start)
-    moved_at_0 = np.linalg.norm(source.data.xpos[forearm] - start)
-    assert abs(moved - moved_at_0) < 0.35 * moved_at_0
+    # the same action moves the wrist as far at α = 0 (Sawyer 0.243 m against 0.232 m; reading
+    # the command 1:1 moved the forearm 2.5 × less)
+    moved = np.linalg.norm(d.xpos[wrist] - start)
+    moved_at_0 = np.linalg.norm(source.data.xpos[wrist] - start)
+    assert abs(moved - moved_at_0) < 0.15 * moved_at_0
 
     # Closing moves every actuated servo toward its closed end (robosuite's format_action sign).
     servos = [sv for sv in env.evolvable.assembly.gripper.servos if sv.actuator]

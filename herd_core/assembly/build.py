@@ -34,6 +34,7 @@ from herd_core.assets import adroit_asset_dir
 from herd_core.tasks import Task, make_task
 
 ROBOTS = ("sawyer", "jaco")
+ROBOT_BASE = "herd_robot_base"   # the static body that carries the robot arm
 SOURCE_ROBOT = "adroit"   # the hand alone in gym's scene (herd_core.assembly.source), D = 0
 
 # Hand finger → the robosuite gripper finger that replaces it (the rest shrink away).
@@ -176,8 +177,14 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     # -- the robot arm ------------------------------------------------------------------------
     arm_spec, arm_info = targets.arm_spec(robot)
     base_pos, base_yaw = placement.BASE_POSE[(task.scene_key, robot)]
-    frame = scene.worldbody.add_frame(pos=base_pos, quat=_yaw_quat(base_yaw))
-    targets.attach_unprefixed(frame, arm_spec.body(arm_info.root_body))
+    # A body of its own carries the robot, so that arm_length can move it (a frame's pose is
+    # not a model field): see ROBOT_BASE in parameters.py.
+    base = scene.worldbody.add_body(name=ROBOT_BASE, pos=base_pos, quat=_yaw_quat(base_yaw))
+    # Massless and static; an explicit (empty) inertial keeps the compiler from deriving an
+    # inertial frame from the body's position, which an in-place move would leave behind.
+    base.explicitinertial = True
+    base.ipos, base.iquat, base.mass, base.inertia = [0, 0, 0], [1, 0, 0, 0], 0.0, [0, 0, 0]
+    targets.attach_unprefixed(base.add_frame(), arm_spec.body(arm_info.root_body))
     gains = SERVO_GAINS[robot]
     for name, kp, kv, (lo, hi) in zip(arm_info.actuator_names, gains["kp"], gains["kv"],
                                       arm_info.torque_limits, strict=True):

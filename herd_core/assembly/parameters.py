@@ -24,7 +24,7 @@ Reading guide — what each parameter does between α_i = 0 (ADROIT) and α_i = 
   observation) moves to the gripper's grip site.
 * ``wrist_joints``: WRJ1/WRJ0 ranges shrink to 0; the wrist capsule and mass shrink.
 * ``arm_length``: the forearm capsule and mass shrink and the wrist offset closes, so the palm
-  ends at the robot flange.
+  ends at the robot flange; the robot base comes forward by as much, so the wrist stays put.
 * ``elbow_joint_range``: the ADROIT arm joints (ARTx/y/z, ARRx/y/z, as the task has them) freeze
   and the *virtual confinement* opens: the robot arm joints' ranges (and their servos'
   ctrlranges) grow from the home posture to robosuite's ranges, so the end effector is frozen at
@@ -38,6 +38,7 @@ from collections.abc import Iterable
 import mujoco
 import numpy as np
 
+from herd_core.assembly.build import ROBOT_BASE
 from herd_core.assembly.targets import compile_quietly
 from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding, SwitchBinding
 
@@ -48,12 +49,16 @@ MASS_EPS = 1e-4      # "negligible mass" ratio; zero mass would make locked dofs
 # A frozen joint's range is [c - w, c + w]: MuJoCo's compiler rejects lo == hi, and 1e-9 rad
 # (or m) is far below anything the simulation resolves.
 FROZEN = 1e-9
-# Virtual confinement, second half: the robot's joints start with this armature (reflected
-# inertia) and reach robosuite's on a log scale. The ADROIT arm servos (kp 500, up to ~375 N·m)
-# react on the flange; robosuite's torque limits (9–80 N·m) cannot hold that, but a heavy
-# flange can, and the DAPG expert keeps its success while the range confinement opens
-# (measured: 30 % → 100 % at α = 0.03·1). Also measured in alpha0-feasibility.md (armature 1e4).
-CONFINEMENT_ARMATURE = 1e4
+# Virtual confinement, second half: the robot's arm servos start this many times stiffer and
+# stronger than herd's robosuite servos (kp, kv and force limits alike, so their time constant
+# kv/kp stays 0.1 s) and reach them on a log scale. While the joint ranges are still narrow the
+# robot must hold the ADROIT arm servos' reaction on the flange (kp 500, up to ~375 N·m, against
+# robosuite's 9-80 N·m limits) and carry the whole 4.9 kg hand, and inside them move the forearm
+# as the ADROIT arm would. Measured with the DAPG door expert on Sawyer, 10 episodes each,
+# against the earlier confinement by armature (1e4 falling to robosuite's on a log scale): at
+# α = 0.2·1 100 % (was 30 %), at 0.3·1 70 % (was 0 %), with only the elbow parameter at 0.5
+# 100 % (was 0 %); a factor of 3 or 30 does worse, 1000 goes unstable.
+CONFINEMENT_SERVO_GAIN = 10.0
 
 FINGERS = ("th", "ff", "mf", "rf", "lf")
 FINGER_GROUP = {"th": "thumb", "ff": "first finger", "mf": "middle finger",
@@ -156,6 +161,18 @@ def _freeze_range(kind: str, name: str, attr: str, src: np.ndarray, point: float
 def _open_range(kind: str, name: str, attr: str, point: float, target) -> FieldBinding:
     return FieldBinding(kind, name, attr, (0, 1), (point - FROZEN, point + FROZEN),
                         tuple(map(float, target)))
+
+
+def _strong_servo(reader: _Reader, actuator: str) -> list[FieldBinding]:
+    """A position servo's kp, kv and force limits from CONFINEMENT_SERVO_GAIN × to the
+    assembly's (log scale, signs kept)."""
+    out = []
+    for attr, index in (("gainprm", (0,)), ("biasprm", (1, 2)), ("forcerange", (0, 1))):
+        value = reader.get("actuator", actuator, attr)[list(index)]
+        out.append(FieldBinding("actuator", actuator, attr, index,
+                                tuple(float(v) * CONFINEMENT_SERVO_GAIN for v in value),
+                                tuple(map(float, value)), log=True))
+    return out
 
 
 def _is_visual(reader: _Reader, geom: str) -> bool:
@@ -306,6 +323,13 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
         b.append(r.geom_pos_scaled(geom, 0.0))
         if not _is_visual(r, geom):
             b.append(_scale("geom", geom, "size", r.get("geom", geom, "size"), EPS))
+    # The robot comes forward by the forearm's length as it shrinks, so that at the home
+    # posture the wrist stays where the ADROIT arm holds it (the arm command and observation
+    # are about the wrist: herd_core.control).
+    base_pos = r.get("body", ROBOT_BASE, "pos")
+    reach = asm.mount_home[1] @ wrist_pos
+    b.append(FieldBinding("body", ROBOT_BASE, "pos", (0, 1, 2), tuple(base_pos),
+                          tuple(base_pos + reach)))
     add("arm_length", "arm", "forearm shrinks; the palm closes onto the robot flange",
         "forearm length (m)", float(np.linalg.norm(wrist_pos)), 0.0, b)
 
@@ -316,13 +340,11 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
                                      strict=True):
         b.append(_open_range("joint", joint, "range", home, rng))
         b.append(_open_range("actuator", act, "ctrlrange", home, rng))
-        armature = float(r.get("joint", joint, "armature")[0])
-        b.append(FieldBinding("dof", joint, "armature", (0,), (CONFINEMENT_ARMATURE,), (armature,),
-                              log=True))
+        b += _strong_servo(r, act)
     add("elbow_joint_range", "arm",
         "ADROIT arm joints freeze; the virtual confinement of the robot opens: its joint ranges "
-        "grow from the home posture to robosuite's, its armature falls from 1e4 to robosuite's "
-        "(log scale)", "robot joint range, mean width (rad)", 0.0,
+        "grow from the home posture to robosuite's, its servos weaken from 10x to herd's "
+        "robosuite servos (log scale)", "robot joint range, mean width (rad)", 0.0,
         float(np.mean([rg[1] - rg[0] for rg in asm.arm.ranges])), b)
 
     names = parameter_names(asm.robot)
