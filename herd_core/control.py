@@ -6,23 +6,25 @@ keeps that meaning at every α:
 
 * **Hand joints** get the same absolute target; the evolved robot clips it to the joint's
   current (shrinking) range. At α = 0 this is exactly the original env.
-* **Arm** (the ADROIT "elbow" slides/hinges): the target ``q_cmd`` says where the forearm should
-  be, X* = H·T(q_cmd), with H the forearm's mount pose in the original scene and T the
-  transform of the ADROIT arm joints. The hand's own arm joints can still do
+* **Arm** (the ADROIT "elbow" slides/hinges): the target ``q_cmd`` says where the source
+  robot's wrist should be, W* = H·T(q_cmd)·W₀, with H the forearm's mount pose in the original
+  scene, T the transform of the ADROIT arm joints and W₀ the wrist's offset on the source's
+  forearm. ``arm_length`` shortens that offset to W(α); S = W₀·W(α)⁻¹ (a translation along the
+  forearm) is what the robot must make up. The hand's own arm joints can still do
   ``q_servo = clip(q_cmd, range(α))``; the robot end effector is asked to do the rest:
-  E* = H·T(q_cmd)·T(q_servo)⁻¹·M⁻¹ (M: forearm mount on the flange). At α = 0 that is the
-  home pose (and the robot is confined there anyway); at α = 1 the hand's arm joints are frozen
-  and the robot carries the forearm to exactly where the ADROIT arm would have put it. A
-  damped-least-squares step of differential IK turns E* into joint targets for the robot's
-  position servos, clipped to the virtual-confinement ranges of the current α.
+  E* = H·T(q_cmd)·S·T(q_servo)⁻¹·M⁻¹ (M: forearm mount on the flange). At α = 0 that is the
+  home pose (and the robot is confined there anyway); at α = 1 the hand's arm joints are frozen,
+  the forearm has no length, and the robot carries the wrist to exactly where the ADROIT arm
+  would have put it. A damped-least-squares step of differential IK turns E* into joint targets
+  for the robot's position servos, clipped to the virtual-confinement ranges of the current α.
 * **Grasp**: the gripper's synchronised servo joints follow one grasp signal, the mean of the
   flexion actions of the four fingers (FF/MF/RF/LF J2–J0, +1 = flexed = closed), mapped onto
   the servos' current range. At α = 0 that range is a point (frozen); at α = 1 it is the
   gripper's range, so "close the hand" closes the gripper.
 
 The observation keeps the ADROIT layout; its arm entries are the *effective* ADROIT arm
-coordinates of the forearm's actual pose (T⁻¹(H⁻¹·X)), so that when the robot moves the forearm
-the policy still sees its arm where it is. At α = 0 they equal the joint values up to the
+coordinates of the wrist's actual pose (T⁻¹(H⁻¹·X·S⁻¹), X the forearm's pose), so that when the
+robot moves the hand the policy still sees its arm where it is. At α = 0 they equal the joint values up to the
 virtual confinement's compliance (≈ mm).
 """
 
