@@ -133,7 +133,18 @@ def test_page_connects_slider_changes_robot_and_job_runs(explorer: Explorer, pag
             break
         except sync_api.TimeoutError:
             continue
-    jacobian.click(force=True)
+    # The click itself can be lost the same way (seen in CI): click again until the server
+    # has the job (running, or already done).
+    def job_taken() -> bool:
+        return ex.jobs.busy is not None or "angle to the straight line" in ex.deps_md.content
+    for _ in range(5):
+        jacobian.click(force=True)
+        deadline = time.perf_counter() + 15.0
+        while not job_taken() and time.perf_counter() < deadline:
+            time.sleep(0.1)
+        if job_taken():
+            break
+    assert job_taken(), f"the Jacobian never ran or ended; DEPS panel: {ex.deps_md.content!r}"
     page.wait_for_function("() => document.body.innerText.includes("
                            "'angle to the straight line')", polling=250, timeout=120_000)
     assert ex.wait_for_jobs()
