@@ -99,6 +99,9 @@ class HerdEnv(gym.Env):
         # toward the elbow at α = 0.3 for the same command; the robot makes up the difference.
         self._wrist = m.body("wrist").id
         self._wrist_source = np.array(self.space["arm_length"].binding("body", "wrist", "pos").source)
+        # How far the wrist has moved along the forearm from the source robot's place; it
+        # changes only with α (set_alpha), not per step.
+        self._wrist_shift = self._wrist_source - m.body_pos[self._wrist]
         self.controller = EndEffectorController(
             model=m, arm_kin=AdroitArmKinematics(self.task.arm_joints),
             mount_home=asm.mount_home, mount_on_flange=asm.mount_on_flange,
@@ -123,6 +126,8 @@ class HerdEnv(gym.Env):
         # on the compiled scene so that a robot does not depend on the episodes run before it.
         self.task.set_scene(self.model, self._scene_at_compile)
         self.evolvable.set_alpha(alpha)
+        if self.controller is not None:
+            self._wrist_shift = self._wrist_source - self.model.body_pos[self._wrist]
         if self._scene:
             self.task.set_scene(self.model, self._scene)
         mujoco.mj_forward(self.model, self.data)
@@ -227,22 +232,18 @@ class HerdEnv(gym.Env):
         arm_rng = m.jnt_range[self._adroit_arm_jnt]
         arm_servo = np.minimum(np.maximum(arm_cmd, arm_rng[:, 0]), arm_rng[:, 1])
         d.ctrl[self._robot_act] = self.controller.joint_targets(
-            d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt], self._wrist_shift())
+            d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt], self._wrist_shift)
         if self._servo_act.size:
             grasp = float(a[self._grasp_idx].sum()) / self._grasp_idx.size
             rng = m.actuator_ctrlrange[self._servo_act]
             lo, hi = rng[:, 0], rng[:, 1]
             d.ctrl[self._servo_act] = 0.5 * (lo + hi) + self._servo_sign * grasp * (0.5 * (hi - lo))
 
-    def _wrist_shift(self) -> np.ndarray:
-        """How far the wrist has moved in the forearm frame from the source robot's place."""
-        return self._wrist_source - self.model.body_pos[self._wrist]
-
     def _observe(self) -> np.ndarray:
         hand_q = self.data.qpos[self._hand_qadr].copy()
         if self.controller is not None:
             hand_q[self._arm_slice] = self.controller.effective_arm_q(
-                self.data, self._forearm, self._wrist_shift())
+                self.data, self._forearm, self._wrist_shift)
         return self.task.observe(self.model, self.data, hand_q)
 
     def render(self):

@@ -77,13 +77,7 @@ class GaussianMLPPolicy:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"policy expects observations of size {self.obs_dim}, got {obs.shape[-1]}")
-        h = (obs - self.in_shift) / (self.in_scale + _EPS)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ w.T + b
-            if i < last:
-                h = np.tanh(h)
-        return h * self.out_scale + self.out_shift
+        return self._forward(obs, rowwise=False)
 
     def mean_rowwise(self, obs: np.ndarray) -> np.ndarray:
         """``mean`` for a (B, obs_dim) batch, every row rounded as if it were alone.
@@ -95,10 +89,13 @@ class GaussianMLPPolicy:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"mean_rowwise takes a (B, {self.obs_dim}) batch, got shape {obs.shape}")
+        return self._forward(obs, rowwise=True)
+
+    def _forward(self, obs: np.ndarray, *, rowwise: bool) -> np.ndarray:
         h = (obs - self.in_shift) / (self.in_scale + _EPS)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = np.sum(h[:, None, :] * w[None, :, :], axis=2) + b
+            h = (np.sum(h[:, None, :] * w[None, :, :], axis=2) if rowwise else h @ w.T) + b
             if i < last:
                 h = np.tanh(h)
         return h * self.out_scale + self.out_shift

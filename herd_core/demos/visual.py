@@ -427,8 +427,8 @@ def _read_meta(path: Path) -> dict[str, Any]:
     load = _yaml_safe_load()
     try:
         meta = load(text) if load is not None else parse_simple_yaml(text)
-    except ValueError:
-        raise
+    except ValueError as e:   # parse_simple_yaml's, which does not know the file
+        raise ValueError(f"{path}: {e}") from e
     except Exception as e:  # yaml.YAMLError and friends
         raise ValueError(f"{path}: not valid YAML ({e})") from e
     if not isinstance(meta, dict):
@@ -457,7 +457,9 @@ def parse_simple_yaml(text: str) -> dict[str, Any]:
             continue
         stripped = line.strip()
         if stripped.startswith("- ") or stripped == "-":
-            if current is None or not isinstance(result.get(current), list):
+            if current is None:   # a top-level list, as PyYAML would read it
+                raise ValueError("expected a mapping of keys, got list")
+            if not isinstance(result.get(current), list):
                 raise ValueError(f"line {number}: list item outside a list: {raw!r}")
             result[current].append(_yaml_scalar(stripped[1:].strip(), number))
             continue
