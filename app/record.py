@@ -48,17 +48,35 @@ def _camera(server: viser.ViserServer, env) -> np.ndarray:
     return palm
 
 
+def _replay_alpha(alpha: float | Sequence[float] | np.ndarray, dim: int) -> np.ndarray:
+    """α of a replay: a number a (α = a·1) or ``dim`` numbers, all in [0, 1]."""
+    a = np.asarray(alpha, dtype=np.float64).reshape(-1)
+    if a.size == 1:
+        a = np.full(dim, float(a[0]))
+    if a.shape != (dim,) or not np.isfinite(a).all() or (a < 0).any() or (a > 1).any():
+        raise ValueError(f"alpha must be a number or {dim} numbers, all in [0, 1]; "
+                         f"got {a.size} value(s) in [{a.min():.3g}, {a.max():.3g}]")
+    return a
+
+
+def _alpha_text(a: np.ndarray) -> str:
+    if np.all(a == a[0]):
+        return f"α = {a[0]:.2f}·1"
+    return f"‖α‖/‖1‖ = {np.linalg.norm(a) / np.sqrt(a.size):.2f} (α from {a.min():.2f} to {a.max():.2f})"
+
+
 def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "static_scenes", *,
            kind: str = "sweep", frames: int = 30, fps: float = 10.0, hold: float = 1.0,
-           policy: str | Path | None = None, alpha: float = 0.0, seed: int = 0,
-           steps: int = 200, every: int = 2, max_faces: int | None = 1000,
+           policy: str | Path | None = None, alpha: float | Sequence[float] | np.ndarray = 0.0,
+           seed: int = 0, steps: int = 200, every: int = 2, max_faces: int | None = 1000,
            stem: str | None = None, html: bool = True, demo: str | Path | None = None,
            visual_demo: str | Path | None = None) -> Recording:
     """Write ``STEM.viser`` (and ``STEM.html``) into ``out_dir``; returns their paths.
 
     Sweep: ``frames`` robots from α = 0 to 1 shown at ``fps``, the last held ``hold`` s.
-    Replay: ``steps`` env steps of ``policy`` on F(α·1) from scene seed ``seed``, every
-    ``every``-th step recorded, played in real time. Demo: every ``every``-th state of the
+    Replay: ``steps`` env steps of ``policy`` on F(α) from scene seed ``seed``, every
+    ``every``-th step recorded, played in real time; ``alpha`` is a number a (α = a·1) or D
+    numbers in [0, 1] (a DEPS phase's robot). Demo: every ``every``-th state of the
     retargeted demonstration ``demo`` (.npz), at the demonstration's fps; ``visual_demo`` (its
     source sequence) adds the human joints.
     """
@@ -93,11 +111,14 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
     stem = stem or f"{kind}_{task.split('@')[0].replace(':', '_')}_{robot}"
     env = herd_core.make_env(task, robot, seed=seed)
     loaded = None
+    robot_text = ""
     if kind == "replay":
         loaded = load_policy_file(policy)  # type: ignore[arg-type]
         check_policy_fits(loaded, env.task.obs_dim, env.task.act_dim,
                           task)
-        env.set_alpha(np.full(env.space.dim, float(alpha)))
+        a_vec = _replay_alpha(alpha, env.space.dim)
+        env.set_alpha(a_vec)
+        robot_text = _alpha_text(a_vec)
     obs, _ = env.reset(seed=seed)
     model, data = env.model, env.data
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
@@ -117,7 +138,7 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
             label.text = text
 
         show(f"{robot}: α = 0 (ADROIT)" if kind == "sweep" else
-             f"{robot}, α = {alpha:.2f}: {Path(str(policy)).name}" if kind == "replay" else
+             f"{robot}, {robot_text}: {Path(str(policy)).name}" if kind == "replay" else
              f"retargeted demonstration: {Path(str(demo)).name}")
         # Two serializers: serialize() may run once and as_html() calls it.
         sers = [server.get_scene_serializer() for _ in range(2 if html else 1)]
@@ -158,7 +179,7 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
                 obs, _, term, trunc, info = env.step(loaded.act(obs, True, rng))  # type: ignore[union-attr]
                 hits += int(info["success"])
                 if t % every == every - 1:
-                    show(f"{robot}, α = {alpha:.2f}: step {t + 1}, success steps {hits}")
+                    show(f"{robot}, {robot_text}: step {t + 1}, success steps {hits}")
                     for s in sers:
                         s.insert_sleep(dt)
                     n += 1
@@ -199,7 +220,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=30, help="sweep: robots from α=0 to 1")
     p.add_argument("--fps", type=float, default=10.0, help="sweep: robots per second")
     p.add_argument("--policy", type=Path, default=None, help="replay: policy file")
-    p.add_argument("--alpha", type=float, default=0.0, help="replay: the robot α·1")
+    p.add_argument("--alpha", default="0",
+                   help="replay: the robot, a number a (α = a·1) or a .json/.npy file "
+                        "(e.g. a transfer run's phases/NNNN.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=200, help="replay: env steps")
     p.add_argument("--every", type=int, default=2,
@@ -221,8 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from herd_core.cli import parse_alpha
+    from herd_core.transfer import alpha_dim
+
+    alpha: float | np.ndarray = 0.0
+    if args.kind == "replay":
+        alpha = parse_alpha(args.alpha, alpha_dim(args.task, args.robot))
     rec = record(args.task, args.robot, args.out, kind=args.kind, frames=args.frames,
-                 fps=args.fps, policy=args.policy, alpha=args.alpha, seed=args.seed,
+                 fps=args.fps, policy=args.policy, alpha=alpha, seed=args.seed,
                  steps=args.steps, every=args.every, max_faces=args.max_faces or None,
                  stem=args.stem, html=not args.no_html, demo=args.demo,
                  visual_demo=args.visual_demo)
@@ -234,7 +263,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run(build_parser().parse_args(argv))
+    import sys
+
+    from herd_core.cli import CLIError
+
+    try:
+        return run(build_parser().parse_args(argv))
+    except (CLIError, ValueError) as e:
+        print(f"herd record: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

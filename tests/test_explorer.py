@@ -558,6 +558,28 @@ def test_record_writes_a_policy_replay(tmp_path: Path) -> None:
         record("door", "sawyer", tmp_path, kind="replay", policy=policy)
 
 
+def test_record_replays_on_a_deps_robot_from_a_phase_file(tmp_path: Path) -> None:
+    """A DEPS phase's robot is not on the diagonal: the replay takes α from the phase file and
+    plays on exactly that robot."""
+    import json
+
+    from app.record import main, record
+
+    policy = tmp_path / "p.npz"
+    GaussianMLPPolicy.random(39, 28, seed=0).save(policy)
+    alpha = np.linspace(0.0, 0.8, 40)
+    phase = tmp_path / "0007.json"
+    phase.write_text(json.dumps({"phase": 7, "alpha_end": alpha.tolist()}))
+    rc = main(["--kind", "replay", "--policy", str(policy), "--alpha", str(phase), "--steps", "4",
+               "--every", "2", "--max-faces", "300", "--no-html", "--stem", "r",
+               "--out", str(tmp_path)])
+    assert rc == 0 and (tmp_path / "r.viser").is_file()
+    assert main(["--kind", "replay", "--policy", str(policy), "--alpha", "1.5",
+                 "--out", str(tmp_path)]) == 2
+    with pytest.raises(ValueError, match="40 numbers"):
+        record("door", "sawyer", tmp_path, kind="replay", policy=policy, alpha=[0.1, 0.2])
+
+
 def test_record_writes_a_retargeted_demonstration(tmp_path: Path) -> None:
     from herd_core.assets import shared_data_dir
 
