@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from app.morph import MeshMorph, collision_standins, rigid_mesh_geoms
+from app.morph import MeshMorph, collision_standins, rigid_mesh_geoms, summarize
 from app.scene import MujocoScene, SceneConfig
 
 KINDS = ("sweep", "replay", "demo")
@@ -48,21 +48,11 @@ def _camera(server: viser.ViserServer, env) -> np.ndarray:
     return palm
 
 
-def _replay_alpha(alpha: float | Sequence[float] | np.ndarray, dim: int) -> np.ndarray:
-    """α of a replay: a number a (α = a·1) or ``dim`` numbers, all in [0, 1]."""
-    a = np.asarray(alpha, dtype=np.float64).reshape(-1)
-    if a.size == 1:
-        a = np.full(dim, float(a[0]))
-    if a.shape != (dim,) or not np.isfinite(a).all() or (a < 0).any() or (a > 1).any():
-        raise ValueError(f"alpha must be a number or {dim} numbers, all in [0, 1]; "
-                         f"got {a.size} value(s) in [{a.min():.3g}, {a.max():.3g}]")
-    return a
-
-
-def _alpha_text(a: np.ndarray) -> str:
-    if np.all(a == a[0]):
-        return f"α = {a[0]:.2f}·1"
-    return f"‖α‖/‖1‖ = {np.linalg.norm(a) / np.sqrt(a.size):.2f} (α from {a.min():.2f} to {a.max():.2f})"
+def _alpha_text(space, alpha: np.ndarray) -> str:
+    if np.all(alpha == alpha[0]):
+        return f"α = {alpha[0]:.2f}·1"
+    progress = summarize(space, alpha, top=0).progress
+    return f"‖α‖/‖1‖ = {progress:.2f} (α from {alpha.min():.2f} to {alpha.max():.2f})"
 
 
 def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "static_scenes", *,
@@ -116,9 +106,8 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
         loaded = load_policy_file(policy)  # type: ignore[arg-type]
         check_policy_fits(loaded, env.task.obs_dim, env.task.act_dim,
                           task)
-        a_vec = _replay_alpha(alpha, env.space.dim)
-        env.set_alpha(a_vec)
-        robot_text = _alpha_text(a_vec)
+        env.set_alpha(alpha)   # the space validates it: a scalar is the diagonal
+        robot_text = _alpha_text(env.space, env.alpha)
     obs, _ = env.reset(seed=seed)
     model, data = env.model, env.data
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

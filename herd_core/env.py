@@ -99,9 +99,7 @@ class HerdEnv(gym.Env):
         # toward the elbow at α = 0.3 for the same command; the robot makes up the difference.
         self._wrist = m.body("wrist").id
         self._wrist_source = np.array(self.space["arm_length"].binding("body", "wrist", "pos").source)
-        # How far the wrist has moved along the forearm from the source robot's place; it
-        # changes only with α (set_alpha), not per step.
-        self._wrist_shift = self._wrist_source - m.body_pos[self._wrist]
+        self._refresh_wrist_shift()
         self.controller = EndEffectorController(
             model=m, arm_kin=AdroitArmKinematics(self.task.arm_joints),
             mount_home=asm.mount_home, mount_on_flange=asm.mount_on_flange,
@@ -127,10 +125,15 @@ class HerdEnv(gym.Env):
         self.task.set_scene(self.model, self._scene_at_compile)
         self.evolvable.set_alpha(alpha)
         if self.controller is not None:
-            self._wrist_shift = self._wrist_source - self.model.body_pos[self._wrist]
+            self._refresh_wrist_shift()
         if self._scene:
             self.task.set_scene(self.model, self._scene)
         mujoco.mj_forward(self.model, self.data)
+
+    def _refresh_wrist_shift(self) -> None:
+        # How far the wrist has moved along the forearm from the source robot's place; it
+        # changes only with α, so it is computed here and not per step.
+        self._wrist_shift = self._wrist_source - self.model.body_pos[self._wrist]
 
     # -- gym API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

@@ -198,8 +198,8 @@ class EvolutionSpace:
         if arr.ndim == 0:
             arr = np.full(self.dim, float(arr))
         if arr.shape != (self.dim,):
-            raise ValueError(f"alpha for {self.robot} must have length {self.dim} "
-                             f"(one entry per evolution parameter), got shape {arr.shape}")
+            raise ValueError(f"alpha for {self.robot} must have length {self.dim}: {self.dim} "
+                             f"numbers, one per evolution parameter; got shape {arr.shape}")
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
             i = int(bad[0])
