@@ -73,7 +73,10 @@ class RunView:
         c = self.config
         episodes = self.metrics[-1].get("sim_episodes", 0) if self.metrics else 0
         iters = self.metrics[-1].get("train_iters", 0) if self.metrics else 0
-        status = self.result.get("status") if self.result else "in progress or stopped"
+        from herd_core.runs import lock_holder
+
+        status = ("finished" if self.result else
+                  "running" if lock_holder(self.path) is not None else "stopped")
         return (f"**run** `{self.path.name}`: {c.get('method', '?')} on {c.get('task', '?')} / "
                 f"{c.get('robot', '?')}, {len(self.phases)} phases, {episodes} episodes, "
                 f"{iters} NPG iterations, {status}")

@@ -6,7 +6,8 @@ Subcommands live in :data:`COMMANDS` (name → help, add_arguments, run); adding
 the main module, do not pull torch in.
 
     herd transfer --task door --robot sawyer --method deps --expert door-v0.pickle --out runs/d0
-    herd transfer ... --out runs/d0 --resume          # continue a killed or budget-limited run
+    herd transfer --out runs/d0 --resume              # continue a killed or budget-limited run
+    herd status runs/d0                               # where it stands (running, phase, α, ...)
     herd eval --task door --robot sawyer --policy runs/d0/policy.npz --alpha 1 --episodes 100
     herd sweep --task door --robot sawyer --policy door-v0.pickle --base 0 --value 0.3
 """
@@ -61,9 +62,10 @@ def _override_fields() -> list[tuple[str, Any]]:
 def _transfer_arguments(p: argparse.ArgumentParser) -> None:
     from herd_core.transfer import METHODS
 
-    p.add_argument("--task", required=True, help="door | hammer | relocate")
-    p.add_argument("--robot", required=True, help="sawyer | jaco")
-    p.add_argument("--method", required=True, choices=METHODS)
+    # task, robot and method are required for a new run; --resume reads them from the run
+    p.add_argument("--task", help="door | hammer | relocate")
+    p.add_argument("--robot", help="sawyer | jaco")
+    p.add_argument("--method", choices=METHODS)
     p.add_argument("--expert", type=Path, help="source policy (DAPG pickle or herd .npz); "
                    "required for deps and revolver")
     p.add_argument("--seed", type=int, help="default 0")
@@ -108,11 +110,15 @@ def _transfer_config(args: argparse.Namespace):
         saved.pop("alpha_dim", None)
         asked = {"task": args.task, "robot": args.robot, "method": args.method}
         wrong = [f"{k}: run has {saved.get(k)!r}, asked for {v!r}" for k, v in asked.items()
-                 if saved.get(k) != v]
+                 if v is not None and saved.get(k) != v]
         if wrong:
             raise CLIError(f"{args.out} holds a different run; " + "; ".join(wrong))
         base = TransferConfig.from_json(saved)
         return base.replace(**overrides)
+    missing = [f"--{k}" for k in ("task", "robot", "method") if getattr(args, k) is None]
+    if missing:
+        raise CLIError(f"{', '.join(missing)} {'is' if len(missing) == 1 else 'are'} required"
+                       + (f" ({args.out} holds no run to resume)" if args.resume else ""))
     if args.method != "scratch":
         if args.expert is None:
             raise CLIError(f"--method {args.method} needs --expert PATH")
@@ -312,6 +318,88 @@ def _export_run(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- status -------------------------------------------------------------------------------------
+def _status_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="transfer run folder(s)")
+    p.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+def format_status(st) -> str:
+    """The text ``herd status`` prints for one :class:`herd_core.runs.RunStatus`."""
+    import numpy as np
+
+    from herd_core.assembly.parameters import parameter_group, parameter_names
+
+    c, last = st.config, st.last
+    head = (f"{st.path}: {c.get('method')} on {c.get('task')} / {c.get('robot')}, seed "
+            f"{c.get('seed')}: {st.state}")
+    if st.state == "running":
+        head += f" (pid {st.pid})"
+    if st.result is not None:
+        head += (f" (α = 1, success {st.result.get('success_rate'):.3f} after "
+                 f"{st.result.get('sim_episodes'):,} episodes)")
+    if st.idle_s is not None:
+        head += f", last record {_duration(st.idle_s)} ago"
+    if last is None:
+        return head + "\n  no step recorded yet"
+    a = np.asarray(last["alpha"], dtype=np.float64)
+    lines = [head]
+    phase = st.phase if st.phase is not None and st.phase.get("phase") == last["phase"] else None
+    where = f"phase {last['phase']} ({last['kind']}, {last['e']} iterations into the phase)"
+    if phase is not None and phase.get("target") is not None:
+        t = np.asarray(phase["target"], dtype=np.float64)
+        where += f", towards ‖α‖/‖1‖ {np.linalg.norm(t) / np.sqrt(t.size):.3f}"
+    lines.append(f"  {where}; {st.phases_done} phases done")
+    lines.append(f"  α: ‖α‖/‖1‖ {last['alpha_progress']:.3f}, mean {a.mean():.3f}, "
+                 f"{a.min():.2f} to {a.max():.2f} per parameter")
+    if c.get("robot") is not None:
+        try:
+            names = parameter_names(c["robot"])
+        except ValueError:
+            names = ()
+        if len(names) == a.size:
+            groups: dict[str, list[float]] = {}
+            for name, v in zip(names, a, strict=True):
+                groups.setdefault(parameter_group(name), []).append(float(v))
+            lines.append("  group means: " + ", ".join(f"{g} {np.mean(v):.2f}"
+                                                        for g, v in groups.items()))
+    ev = st.last_evaluation
+    if ev is not None:
+        lines.append(f"  last evaluation: success {ev['success_rate']:.3f} ({ev['kind']}, "
+                     f"{c.get('eval_episodes')} deterministic episodes; q = {c.get('q')})")
+    lines.append(f"  {last['train_iters']:,} NPG iterations, {last['sim_episodes']:,} simulation "
+                 f"episodes ({last.get('evaluations', 0):,} evaluations), "
+                 f"{last['env_steps']:,} env steps, {_duration(float(last['wall_time']))} of run time")
+    if st.recent is not None:
+        lines.append(f"  recently: {st.recent['train_iters']:,.0f} iterations and "
+                     f"{st.recent['sim_episodes']:,.0f} episodes per hour of run time")
+    return "\n".join(lines)
+
+
+def _status_run(args: argparse.Namespace) -> int:
+    from herd_core.runs import run_status
+
+    for i, path in enumerate(args.runs):
+        try:
+            st = run_status(path)
+        except (FileNotFoundError, ValueError) as e:
+            raise CLIError(str(e)) from None
+        if args.json:
+            print(json.dumps(st.to_json()))
+        else:
+            print(("\n" if i else "") + format_status(st))
+    return 0
+
+
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 COMMANDS: dict[str, Command] = {
     "transfer": ("transfer a policy from the source robot to a target robot",
@@ -320,6 +408,8 @@ COMMANDS: dict[str, Command] = {
     "sweep": ("success of a policy with one evolution parameter at a time moved from a base "
               "robot", _sweep_arguments, _sweep_run),
     "export": ("write the robot F(alpha) as a standalone MJCF file", _export_arguments, _export_run),
+    "status": ("where transfer runs stand: state, phase, alpha, success, episodes, iterations",
+               _status_arguments, _status_run),
     # (help, add_arguments, run) from a stdlib-only module: torch loads when the command runs
     "expert": __import__("herd_core.expert_cli", fromlist=["COMMAND"]).COMMAND,
 }

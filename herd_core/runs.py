@@ -25,6 +25,10 @@ on F(1), ``final_train``: an NPG iteration on F(1)), ``phase``, ``e`` (iteration
 (cumulative counts) and ``wall_time`` (seconds, cumulative over resumes). ``train`` records
 add the NPG statistics and the iteration's ``sample_time`` / ``update_time``.
 
+:func:`run_status` (what ``herd status`` prints) reads where a run stands without writing to
+it: running (a transfer holds ``.lock``), stopped (killed or out of budget; resumable),
+finished (``result.json``: α = 1 and the target success rate reached) or not started.
+
 Crash safety. Every file is written to a temporary name in the same folder, fsynced and
 ``os.replace``-d into place, so a reader sees the old or the new version, never a torn one.
 A step appends its metrics line (fsynced), then writes the checkpoint files, and finally
@@ -40,7 +44,9 @@ import contextlib
 import json
 import os
 import tempfile
+import time
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -299,3 +305,96 @@ def rng_from_state(state: Mapping[str, Any]) -> np.random.Generator:
     bg = np.random.PCG64()
     bg.state = dict(state)
     return np.random.Generator(bg)
+
+
+# -- status of a run, for readers ------------------------------------------------------------------
+def lock_holder(path: str | Path) -> int | None:
+    """PID of the process that holds the run folder's lock (a transfer writing it), or None.
+
+    Read from ``/proc/locks`` rather than by trying the lock: a probe that takes the lock, even
+    for a moment, can make a transfer starting at that moment refuse the folder. Where
+    ``/proc/locks`` does not exist (not Linux) this returns None."""
+    lock = Path(path) / ".lock"
+    try:
+        st = lock.stat()
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return None
+    device = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    for line in lines:
+        fields = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 17742 fe:00:5531099 0 EOF" (blocked waiters carry "->")
+        if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == device:
+            return int(fields[4])
+    return None
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """Where a run stands, from its files alone (what ``herd status`` prints)."""
+
+    path: Path
+    config: dict[str, Any]
+    state: str                      # "running", "finished", "stopped" or "not started"
+    pid: int | None                 # the transfer writing the folder, while running
+    result: dict[str, Any] | None   # result.json, once the run has finished
+    last: dict[str, Any] | None     # the last metrics record
+    last_evaluation: dict[str, Any] | None   # the last record that evaluated the policy
+    phase: dict[str, Any] | None    # the newest phases/NNNN.json
+    phases_done: int
+    idle_s: float | None            # seconds since metrics.jsonl was last written
+    recent: dict[str, float] | None  # iterations and episodes per hour of run time, recently
+
+    @property
+    def alpha(self) -> np.ndarray | None:
+        return None if self.last is None else np.asarray(self.last["alpha"], dtype=np.float64)
+
+    def to_json(self) -> dict[str, Any]:
+        last = self.last or {}
+        keys = ("phase", "kind", "alpha_progress", "alpha_mean", "sim_episodes", "env_steps",
+                "train_iters", "evaluations", "wall_time")
+        ev = self.last_evaluation
+        return {"run": str(self.path), "state": self.state, "pid": self.pid,
+                **{k: self.config.get(k) for k in ("task", "robot", "method", "seed")},
+                **{k: last.get(k) for k in keys},
+                "alpha": last.get("alpha"),
+                "success_rate": None if ev is None else ev["success_rate"],
+                "success_rate_kind": None if ev is None else ev["kind"],
+                "phases_done": self.phases_done, "idle_s": self.idle_s, "recent": self.recent,
+                "result": self.result}
+
+
+def run_status(path: str | Path, recent_records: int = 200) -> RunStatus:
+    """Read ``path`` (nothing is written; the run may be going on) into a :class:`RunStatus`.
+    ``recent`` rates are over the last ``recent_records`` metrics records, by the run's own
+    ``wall_time`` (which does not count the time a run was stopped)."""
+    run = RunDir.read_only(path)
+    metrics = run.metrics() if run.metrics_path.is_file() else []
+    phases = run.phases()
+    result_path = run.path / "result.json"
+    result = read_json(result_path) if result_path.is_file() else None
+    last = metrics[-1] if metrics else None
+    pid = lock_holder(run.path)
+    if pid is not None:
+        state = "running"
+    elif last is None:
+        state = "not started"
+    elif result is not None:   # written only when α = 1 and the success rate reached 80 %
+        state = "finished"
+    else:
+        state = "stopped"      # killed, or stopped by its --max-iters budget: resumable
+    evaluation = next((m for m in reversed(metrics) if m.get("success_rate") is not None), None)
+    recent = None
+    window = metrics[-recent_records:]
+    if len(window) >= 2:
+        dt = float(window[-1]["wall_time"]) - float(window[0]["wall_time"])
+        if dt > 0:
+            recent = {key: 3600.0 * (window[-1][key] - window[0][key]) / dt
+                      for key in ("train_iters", "sim_episodes")}
+    idle = None
+    if run.metrics_path.is_file() and last is not None:
+        idle = max(0.0, time.time() - run.metrics_path.stat().st_mtime)
+    return RunStatus(path=run.path, config=run.config(), state=state, pid=pid, result=result,
+                     last=last, last_evaluation=evaluation, phase=phases[-1] if phases else None,
+                     phases_done=sum(p.get("status") == "done" for p in phases), idle_s=idle,
+                     recent=recent)

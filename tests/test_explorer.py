@@ -481,6 +481,7 @@ def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Pa
     ex.load_run_button.value = True
     ex.settle()
     assert ex.run is not None and "3 phases" in ex.run_md.content
+    assert "stopped" in ex.run_md.content   # no result.json, no transfer holding the lock
     assert ex.alpha_plot is not None
     assert len(ex.alpha_plot.data) == 1 + len(ex.space.groups)  # x + one series per group
     assert len(ex.alpha_plot.data[0]) == 4                        # start + 3 phase ends

@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from herd_core.cli import format_status
 from herd_core.cli import main as cli_main
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir
+from herd_core.runs import RunDir, run_status
 from herd_core.sampler import Batch, Trajectory
 from herd_core.transfer import TransferConfig, run
 
@@ -161,6 +162,25 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert):
     assert res.evaluations == n_eval
     assert json.loads((tmp_path / "r" / "result.json").read_text())["status"] == "done"
     assert GaussianMLPPolicy.load(tmp_path / "r" / "policy.npz").obs_dim == OBS
+    st = run_status(tmp_path / "r")
+    assert st.state == "finished" and st.pid is None and st.phases_done == res.phases
+    assert st.last == metrics[-1] and st.result is not None
+    text = format_status(st)
+    assert "deps on door / sawyer, seed 0: finished (α = 1, success" in text
+    assert f"{res.sim_episodes:,} episodes)" in text and "group means: thumb 1.00" in text
+
+
+def test_status_of_a_new_run_and_of_other_folders(tmp_path, capsys):
+    RunDir.create(tmp_path / "new", {"task": "door", "robot": "sawyer", "method": "deps",
+                                     "seed": 0, "alpha_dim": D})
+    st = run_status(tmp_path / "new")
+    assert (st.state, st.last, st.idle_s, st.recent) == ("not started", None, None, None)
+    assert "no step recorded yet" in format_status(st)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "config.json").write_text('{"format": "something-else"}')
+    for folder, message in (("other", "not a herd run"), ("absent", "no config.json")):
+        assert cli_main(["status", str(tmp_path / "new"), str(tmp_path / folder)]) == 2
+        assert message in capsys.readouterr().err
 
 
 def test_revolver_steps_uniformly(npz_expert):
@@ -351,6 +371,26 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
     assert cli_main(["transfer", "--task", "door", "--robot", "sawyer", "--method", "deps",
                      "--out", str(out), "--resume"]) == 2
     assert "different run" in capsys.readouterr().err
+    # the folder alone is enough to resume: task, robot, method and settings come from the run
+    assert cli_main(["transfer", "--out", str(out), "--resume", "--workers", "0",
+                     "--max-iters", "3", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["train_iters"] == 3
+    assert cli_main(["transfer", "--out", str(tmp_path / "none"), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "--task, --robot, --method are required" in err and "holds no run" in err
+    assert not (tmp_path / "none").exists()
+    # herd status: stopped by the budget, then the same folder while a transfer holds its lock
+    assert cli_main(["status", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "revolver on door / sawyer, seed 0: stopped, last record" in text
+    assert "3 NPG iterations" in text and "group means: thumb 0.0" in text
+    with RunDir(out).lock():
+        assert cli_main(["status", "--json", str(out)]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["state"] == "running" and st["pid"] == os.getpid() and st["train_iters"] == 3
+    assert st["sim_episodes"] == RunDir(out).metrics()[-1]["sim_episodes"]
+    assert cli_main(["status", str(tmp_path / "none")]) == 2
+    assert "not a herd run folder" in capsys.readouterr().err
     np.save(tmp_path / "a.npy", np.full(D, 0.5))
     for alpha in ("0", "0.5", str(tmp_path / "a.npy")):
         assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",

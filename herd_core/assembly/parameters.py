@@ -101,6 +101,18 @@ def parameter_names(robot: str) -> tuple[str, ...]:
     return tuple(names)
 
 
+def parameter_group(name: str) -> str:
+    """The table group of a parameter name: its finger, or palm, wrist or arm."""
+    finger = name.split("_", 1)[0]
+    if finger in FINGER_GROUP:
+        return FINGER_GROUP[finger]
+    group = {"palm_shape": "palm", "wrist_joints": "wrist", "arm_length": "arm",
+             "elbow_joint_range": "arm"}.get(name)
+    if group is None:
+        raise ValueError(f"unknown evolution parameter {name!r}")
+    return group
+
+
 class _Reader:
     """Source values straight from the assembly spec (the ADROIT hand as gym builds it)."""
 
@@ -186,9 +198,9 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
     kept = asm.gripper.finger_map            # hand finger → gripper finger subtree root
     params: dict[str, EvolutionParameter] = {}
 
-    def add(name, group, description, quantity, ts, tt, bindings, switches=()):
-        params[name] = EvolutionParameter(name, group, description, quantity, float(ts), float(tt),
-                                          tuple(bindings), tuple(switches))
+    def add(name, description, quantity, ts, tt, bindings, switches=()):
+        params[name] = EvolutionParameter(name, parameter_group(name), description, quantity,
+                                          float(ts), float(tt), tuple(bindings), tuple(switches))
 
     # -- segment lengths ------------------------------------------------------------------
     for f in FINGERS:
@@ -213,7 +225,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
             if length_child is None:  # distal: the capsule's full length
                 cap = [g for g in r.body_geoms(body) if asm.spec.geom(g).type == mujoco.mjtGeom.mjGEOM_CAPSULE]
                 length_child = 2 * float(r.get("geom", cap[0], "size")[1]) if cap else 0.0
-            add(f"{f}_{s}_length", FINGER_GROUP[f], f"{f} {s} segment shrinks to zero length",
+            add(f"{f}_{s}_length", f"{f} {s} segment shrinks to zero length",
                 "segment length (m)", length_child, EPS * length_child, b)
 
     # -- joint ranges -----------------------------------------------------------------------
@@ -245,12 +257,12 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
             if asm.robot == "jaco" and JACO_SERVO_PARAM.get(f) == name:
                 b += servo_bindings.get(f, [])
                 desc += f"; the Jaco {kept[f]} servo opens to its range"
-            add(name, FINGER_GROUP[f], desc, f"{joint} range width (rad)", rng[1] - rng[0], 0.0, b)
+            add(name, desc, f"{joint} range width (rad)", rng[1] - rng[0], 0.0, b)
 
     if asm.robot == "sawyer":
         for f in ("th", "ff"):
             servo = [s for s in asm.gripper.servos if s.finger == f][0]
-            add(f"{f}_slide_joint", FINGER_GROUP[f],
+            add(f"{f}_slide_joint",
                 f"Rethink {servo.joint} (synchronised prismatic servo) opens from frozen to its range",
                 "slide range width (m)", 0.0, servo.range[1] - servo.range[0], servo_bindings[f])
 
@@ -279,7 +291,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
                 b += joint_freeze(joint)
             desc += "; its joints freeze"
         radius = r.get("geom", f"C_{f}proximal", "size")[0]
-        add(f"{f}_shape", FINGER_GROUP[f], desc, "proximal capsule radius (m)", radius, EPS * radius,
+        add(f"{f}_shape", desc, "proximal capsule radius (m)", radius, EPS * radius,
             b, sw)
 
     # -- knuckle positions ------------------------------------------------------------------
@@ -287,7 +299,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
         body = KNUCKLE_BODY[f]
         pos = r.get("body", body, "pos")
         target = asm.gripper.knuckle_targets.get(f, asm.gripper.palm_centre)
-        add(f"{f}_knuckle_position", FINGER_GROUP[f],
+        add(f"{f}_knuckle_position",
             f"{body} moves to {'the gripper finger mount' if f in kept else 'the palm centre'}",
             "knuckle displacement (m)", 0.0, float(np.linalg.norm(np.asarray(target) - pos)),
             [_to("body", body, "pos", pos, target)])
@@ -300,7 +312,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
     for geom in ("C_palm0", "C_palm1"):
         b.append(_scale("geom", geom, "size", r.get("geom", geom, "size"), EPS))
     grown, sw = _grow_gripper_part(r, asm.gripper.part_bodies["base"])
-    add("palm_shape", "palm", "palm boxes and mass shrink, the gripper base grows, S_grasp moves "
+    add("palm_shape", "palm boxes and mass shrink, the gripper base grows, S_grasp moves "
         "to the gripper's grip site", "palm box half-width (m)",
         r.get("geom", "C_palm0", "size")[0], EPS * r.get("geom", "C_palm0", "size")[0], b + grown, sw)
 
@@ -311,7 +323,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
     b.append(_scale("body", "wrist", "mass", r.get("body", "wrist", "mass"), MASS_EPS))
     b.append(_scale("body", "wrist", "inertia", r.get("body", "wrist", "inertia"), MASS_EPS))
     wr = r.get("joint", "WRJ0", "range")
-    add("wrist_joints", "wrist", "WRJ1/WRJ0 freeze; the wrist shrinks", "WRJ0 range width (rad)",
+    add("wrist_joints", "WRJ1/WRJ0 freeze; the wrist shrinks", "WRJ0 range width (rad)",
         wr[1] - wr[0], 0.0, b)
 
     wrist_pos = r.get("body", "wrist", "pos")
@@ -330,7 +342,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
     reach = asm.mount_home[1] @ wrist_pos
     b.append(FieldBinding("body", ROBOT_BASE, "pos", (0, 1, 2), tuple(base_pos),
                           tuple(base_pos + reach)))
-    add("arm_length", "arm", "forearm shrinks; the palm closes onto the robot flange",
+    add("arm_length", "forearm shrinks; the palm closes onto the robot flange",
         "forearm length (m)", float(np.linalg.norm(wrist_pos)), 0.0, b)
 
     b = []
@@ -341,7 +353,7 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
         b.append(_open_range("joint", joint, "range", home, rng))
         b.append(_open_range("actuator", act, "ctrlrange", home, rng))
         b += _strong_servo(r, act)
-    add("elbow_joint_range", "arm",
+    add("elbow_joint_range",
         "ADROIT arm joints freeze; the virtual confinement of the robot opens: its joint ranges "
         "grow from the home posture to robosuite's, its servos weaken from 10x to herd's "
         "robosuite servos (log scale)", "robot joint range, mean width (rad)", 0.0,
