@@ -36,6 +36,9 @@ def build_view_parser(prog: str = "herd view") -> argparse.ArgumentParser:
 
 def view_main(argv: Sequence[str] | None = None, *, prog: str = "herd view") -> int:
     args = build_view_parser(prog).parse_args(argv)
+    from herd_core.mujoco_warnings import route_mujoco_warnings
+
+    route_mujoco_warnings()
     if args.xml is not None:
         import mujoco
 

@@ -255,7 +255,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     import sys
 
     from herd_core.cli import CLIError
+    from herd_core.mujoco_warnings import route_mujoco_warnings
 
+    route_mujoco_warnings()
     try:
         return run(build_parser().parse_args(argv))
     except (CLIError, ValueError) as e:

@@ -429,6 +429,9 @@ def main(argv: Sequence[str] | None = None, commands: dict[str, Command] | None 
     commands = COMMANDS if commands is None else commands
     parser = build_parser(commands)
     args = parser.parse_args(argv)
+    from herd_core.mujoco_warnings import route_mujoco_warnings
+
+    route_mujoco_warnings()
     try:
         return commands[args.command][2](args)
     except CLIError as e:

@@ -218,6 +218,9 @@ def _env_info(env) -> dict:
 def _worker_main(conn: Connection, task: str, robot: str, count: int, seed: int) -> None:
     """A worker's life: build envs, then serve requests until "close" or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    from herd_core.mujoco_warnings import route_mujoco_warnings
+
+    route_mujoco_warnings()  # this process is the sampler's own
     try:
         envs = _make_envs(task, robot, count, seed)
         conn.send(("ready", _env_info(envs[0])))

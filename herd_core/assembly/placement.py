@@ -58,6 +58,7 @@ from herd_core.assembly.targets import (
 )
 from herd_core.assets import adroit_asset_dir
 from herd_core.kinematics import body_pose, quat_error, solve_pose_ik
+from herd_core.mujoco_warnings import route_mujoco_warnings
 
 TASKS: tuple[str, ...] = ("door", "hammer", "relocate")
 FOREARM_BODY = "forearm"
@@ -882,6 +883,7 @@ def _literal_tables(reports: Sequence[PlacementReport]) -> str:
 
 
 def main() -> None:
+    route_mujoco_warnings()
     reports: list[PlacementReport] = []
     for robot in ROBOTS:
         cache: HomeCache = {}

@@ -511,8 +511,9 @@ def attach_unprefixed(frame: mujoco.MjsFrame, body: mujoco.MjsBody) -> mujoco.Mj
 
     The warning only says that such a model may not round-trip through XML saving; the names
     attached here are unique already (robosuite prefixes them, the ADROIT hand replaces its own).
-    MuJoCo also prints it from C (and appends it to MUJOCO_LOG.TXT); that copy cannot be silenced
-    without replacing MuJoCo's process-wide warning handler, which this module does not do.
+    MuJoCo also prints it from C (and appends it to MUJOCO_LOG.TXT); that copy goes only where
+    the process's MuJoCo warning handler sends it, which herd's entry points set
+    (:mod:`herd_core.mujoco_warnings`); a library call does not replace a process-wide handler.
     """
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")

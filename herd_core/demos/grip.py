@@ -399,6 +399,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--report", type=Path, help="also write the report here (JSON)")
     args = p.parse_args(argv)
+    from herd_core.mujoco_warnings import route_mujoco_warnings
+
+    route_mujoco_warnings()
     if not args.demo.is_file():
         p.error(f"demonstration not found: {args.demo}")
     cfg = GripConfig(trials=args.trials, first_trials=args.first_trials,

@@ -1188,6 +1188,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         default=RetargetConfig.penetration_weight)
     parser.add_argument("--frames", type=int, default=None, help="only the first N frames")
     args = parser.parse_args(argv)
+    from herd_core.mujoco_warnings import route_mujoco_warnings
+
+    route_mujoco_warnings()
     from herd_core.demos.visual import load_visual_demo
 
     demo = load_visual_demo(args.visual_demo)
