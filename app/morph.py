@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from herd_core.evolution import alpha_progress
+
 # Which id space a binding's element name lives in ("dof" fields are addressed by joint name).
 _OBJ = {"body": mujoco.mjtObj.mjOBJ_BODY, "geom": mujoco.mjtObj.mjOBJ_GEOM,
         "joint": mujoco.mjtObj.mjOBJ_JOINT, "dof": mujoco.mjtObj.mjOBJ_JOINT,
@@ -214,7 +216,7 @@ def summarize(space, alpha: np.ndarray, top: int = 5) -> AlphaSummary:
                   float(space.parameters[i].theta(a[i])), space.parameters[i].quantity)
                  for i in order)
     return AlphaSummary(dim=int(a.size), distance=float(np.linalg.norm(1.0 - a)),
-                        progress=float(np.linalg.norm(a) / np.sqrt(max(a.size, 1))),
+                        progress=alpha_progress(a),
                         mean=float(a.mean()) if a.size else 0.0, top=rows)
 
 

@@ -157,6 +157,7 @@ class _Progress:
 
 
 def _transfer_run(args: argparse.Namespace) -> int:
+    from herd_core.evolution import alpha_progress
     from herd_core.transfer import run
 
     try:
@@ -177,7 +178,7 @@ def _transfer_run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     print(json.dumps({"status": result.status, "run": str(result.run_dir),
-                      "alpha_progress": float(sum(result.alpha ** 2) ** 0.5 / len(result.alpha) ** 0.5),
+                      "alpha_progress": alpha_progress(result.alpha),
                       "success_rate": result.success_rate, "sim_episodes": result.sim_episodes,
                       "env_steps": result.env_steps, "train_iters": result.train_iters,
                       "phases": result.phases, "wall_time": round(result.wall_time, 1)}))
@@ -338,6 +339,7 @@ def format_status(st) -> str:
     import numpy as np
 
     from herd_core.assembly.parameters import parameter_group, parameter_names
+    from herd_core.evolution import alpha_progress
 
     c, last = st.config, st.last
     head = (f"{st.path}: {c.get('method')} on {c.get('task')} / {c.get('robot')}, seed "
@@ -356,8 +358,7 @@ def format_status(st) -> str:
     phase = st.phase if st.phase is not None and st.phase.get("phase") == last["phase"] else None
     where = f"phase {last['phase']} ({last['kind']}, {last['e']} iterations into the phase)"
     if phase is not None and phase.get("target") is not None:
-        t = np.asarray(phase["target"], dtype=np.float64)
-        where += f", towards ‖α‖/‖1‖ {np.linalg.norm(t) / np.sqrt(t.size):.3f}"
+        where += f", towards ‖α‖/‖1‖ {alpha_progress(phase['target']):.3f}"
     lines.append(f"  {where}; {st.phases_done} phases done")
     lines.append(f"  α: ‖α‖/‖1‖ {last['alpha_progress']:.3f}, mean {a.mean():.3f}, "
                  f"{a.min():.2f} to {a.max():.2f} per parameter")

@@ -40,6 +40,13 @@ _MODEL_ATTR = {"ipos": "ipos", "inertia": "inertia", "pos": "pos", "quat": "quat
 _SPEC_KIND = {"dof": "joint"}
 
 
+def alpha_progress(alpha) -> float:
+    """‖α‖/‖1‖: how far a robot has evolved, 0 at the source and 1 only at the target (the
+    number a of α = a·1 on the diagonal); 0 for an empty α."""
+    a = np.asarray(alpha, dtype=np.float64).reshape(-1)
+    return float(np.linalg.norm(a) / np.sqrt(a.size)) if a.size else 0.0
+
+
 @dataclass(frozen=True)
 class FieldBinding:
     """One slice of one model field that a parameter moves linearly from source to target."""

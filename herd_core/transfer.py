@@ -79,6 +79,7 @@ from herd_core.deps import (
     sample_sphere,
     step_direction,
 )
+from herd_core.evolution import alpha_progress
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.runs import RunDir, rng_from_state, rng_state
 from herd_core.sampler import HORIZON, REWARDS, Batch
@@ -339,7 +340,7 @@ class _Loop:
     def base_record(self, kind: str) -> dict:
         a = self.s["alpha"]
         return {"kind": kind, "phase": self.s["phase"], "e": self.s["e"], "alpha": a.tolist(),
-                "alpha_progress": float(np.linalg.norm(a) / np.sqrt(self.D)),
+                "alpha_progress": alpha_progress(a),
                 "alpha_mean": float(a.mean()), "success_rate": None,
                 "batch_success_rate": None}
 
