@@ -381,8 +381,14 @@ def format_status(st) -> str:
                  f"episodes ({last.get('evaluations', 0):,} evaluations), "
                  f"{last['env_steps']:,} env steps, {_duration(float(last['wall_time']))} of run time")
     if st.recent is not None:
-        lines.append(f"  recently: {st.recent['train_iters']:,.0f} iterations and "
-                     f"{st.recent['sim_episodes']:,.0f} episodes per hour of run time")
+        r = st.recent
+        lines.append(f"  recently, per hour of run time: {r['train_iters']:,.0f} iterations, "
+                     f"{r['sim_episodes']:,.0f} episodes, ‖1 − α‖ "
+                     f"{'down' if r['distance'] >= 0 else 'up'} {abs(r['distance']):.3f}")
+        left = float(np.linalg.norm(1.0 - a))
+        if st.state != "finished" and left > 0 and r["distance"] > 0:
+            lines.append(f"  at that pace α reaches 1 in about {_duration(3600 * left / r['distance'])}"
+                         " more run time (then the target's own training)")
     return "\n".join(lines)
 
 

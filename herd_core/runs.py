@@ -343,7 +343,9 @@ class RunStatus:
     phase: dict[str, Any] | None    # the newest phases/NNNN.json
     phases_done: int
     idle_s: float | None            # seconds since metrics.jsonl was last written
-    recent: dict[str, float] | None  # iterations and episodes per hour of run time, recently
+    # per hour of run time over the last hour of it: train_iters, sim_episodes, and how much
+    # ‖1 − α‖ shrank (distance)
+    recent: dict[str, float] | None
 
     @property
     def alpha(self) -> np.ndarray | None:
@@ -364,10 +366,10 @@ class RunStatus:
                 "result": self.result}
 
 
-def run_status(path: str | Path, recent_records: int = 200) -> RunStatus:
+def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
     """Read ``path`` (nothing is written; the run may be going on) into a :class:`RunStatus`.
-    ``recent`` rates are over the last ``recent_records`` metrics records, by the run's own
-    ``wall_time`` (which does not count the time a run was stopped)."""
+    ``recent`` rates are over the last ``recent_s`` seconds of the run's own ``wall_time``
+    (which does not count the time a run was stopped)."""
     run = RunDir.read_only(path)
     metrics = run.metrics() if run.metrics_path.is_file() else []
     phases = run.phases()
@@ -385,12 +387,15 @@ def run_status(path: str | Path, recent_records: int = 200) -> RunStatus:
         state = "stopped"      # killed, or stopped by its --max-iters budget: resumable
     evaluation = next((m for m in reversed(metrics) if m.get("success_rate") is not None), None)
     recent = None
-    window = metrics[-recent_records:]
-    if len(window) >= 2:
-        dt = float(window[-1]["wall_time"]) - float(window[0]["wall_time"])
+    if last is not None:
+        first = next(m for m in metrics if m["wall_time"] >= last["wall_time"] - recent_s)
+        dt = float(last["wall_time"]) - float(first["wall_time"])
         if dt > 0:
-            recent = {key: 3600.0 * (window[-1][key] - window[0][key]) / dt
+            recent = {key: 3600.0 * (last[key] - first[key]) / dt
                       for key in ("train_iters", "sim_episodes")}
+            gone = (np.linalg.norm(1.0 - np.asarray(first["alpha"], dtype=np.float64))
+                    - np.linalg.norm(1.0 - np.asarray(last["alpha"], dtype=np.float64)))
+            recent["distance"] = 3600.0 * float(gone) / dt
     idle = None
     if run.metrics_path.is_file() and last is not None:
         idle = max(0.0, time.time() - run.metrics_path.stat().st_mtime)

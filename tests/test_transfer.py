@@ -168,6 +168,12 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert):
     text = format_status(st)
     assert "deps on door / sawyer, seed 0: finished (α = 1, success" in text
     assert f"{res.sim_episodes:,} episodes)" in text and "group means: thumb 1.00" in text
+    # the whole fake run is within the last hour of run time: ‖1 − α‖ went from √D to 0
+    assert st.recent is not None
+    hours = (metrics[-1]["wall_time"] - metrics[0]["wall_time"]) / 3600
+    assert metrics[0]["alpha"] == [0.0] * D and metrics[-1]["alpha"] == [1.0] * D
+    assert st.recent["distance"] * hours == pytest.approx(np.sqrt(D))
+    assert "‖1 − α‖ down" in text and "at that pace" not in text
 
 
 def test_status_of_a_new_run_and_of_other_folders(tmp_path, capsys):
