@@ -69,6 +69,7 @@ class ExplorerConfig:
     # cores (a process of its own, no GIL shared with the replay); 0 runs in-process (tests).
     sampler_workers: int = 1
     envs_per_worker: int = 4
+    run_follow_s: float = 10.0        # how often "follow the run" looks for new records
     viewer: ViewerConfig = field(default_factory=lambda: ViewerConfig(title="herd explorer"))
     scene: SceneConfig = field(default_factory=SceneConfig)
 
@@ -106,6 +107,11 @@ class Explorer:
         self._curve: list[IterationStats] = []
         self.run: RunView | None = None
         self.last_error: str | None = None
+        # "follow the run": a thread of its own reads the folder (metrics.jsonl grows to
+        # megabytes in a long run) and hands the result to the simulation thread
+        self._follow_stop = threading.Event()
+        self._follow_thread = threading.Thread(target=self._follow_loop, name="herd-run-follow",
+                                               daemon=True)
 
         # The target α the sliders ask for; see the module docstring.
         self._alpha_lock = threading.Lock()
@@ -124,9 +130,11 @@ class Explorer:
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Explorer:
         self.viewer.start()
+        self._follow_thread.start()
         return self
 
     def stop(self) -> None:
+        self._follow_stop.set()
         self.jobs.stop()
         if self._sampler is not None and not self.jobs.thread.is_alive():
             with contextlib.suppress(Exception):
@@ -297,28 +305,58 @@ class Explorer:
         except (OSError, ValueError) as e:
             self._error("Run not loaded", str(e), self.run_md)
             return False
-        self.run = run
-        self.run_md.content = run.markdown()
-        x, groups = run.alpha_path(self.space.groups, self.space.names)
         if self.alpha_plot is not None:
             self.alpha_plot.remove()
         with self.run_folder:
             self.alpha_plot = self.server.gui.add_uplot(
-                data=(x, *groups.values()) if x.size else (np.zeros(1), *(np.zeros(1)
-                                                                          for _ in groups)),
+                data=(np.zeros(1), *(np.zeros(1) for _ in self.space.groups)),
                 series=(uplot.Series(label="phase"),
                         *(uplot.Series(label=g, stroke=_GROUP_COLORS[k % len(_GROUP_COLORS)])
-                          for k, g in enumerate(groups))),
+                          for k, g in enumerate(self.space.groups))),
                 title="α per group over phases", aspect=1.4, order=self._run_plot_order)
+        self._show_run(run)
+        if len(run):
+            self._show_phase(len(run) - 1)
+        return True
+
+    def _show_run(self, run: RunView) -> None:
+        """Simulation thread: the run's summary, curves and phase range (not its robot)."""
+        self.run = run
+        self.run_md.content = run.markdown()
+        x, groups = run.alpha_path(self.space.groups, self.space.names)
+        if self.alpha_plot is not None and x.size:
+            self.alpha_plot.data = (x, *groups.values())
         ex, ey = run.success_curve()
         self.run_success_plot.data = (ex, ey) if ex.size else (np.zeros(1), np.zeros(1))
         n = len(run)
         self.phase_slider.max = max(n - 1, 1)
         self.phase_slider.disabled = n == 0
         self.snap_button.disabled = n == 0
-        if n:
-            self._show_phase(n - 1)
-        return True
+
+    def _follow_loop(self) -> None:
+        """Follow thread: while "follow the run" is on, re-read the loaded run when its files
+        change. The robot and the replay stay as they are; the phase slider reaches the new
+        phases."""
+        seen: tuple[Path, tuple[int, ...]] | None = None
+        while not self._follow_stop.wait(self.config.run_follow_s):
+            run = self.run
+            if run is None or not self.follow_box.value:
+                seen = None
+                continue
+            try:
+                stamp = tuple(int(x) for p in (run.path / "metrics.jsonl", run.path / "phases")
+                              for x in (p.stat().st_mtime_ns, p.stat().st_size))
+                if seen == (run.path, stamp):
+                    continue
+                fresh = load_run(run.path)
+            except (OSError, ValueError):
+                continue       # a folder being replaced or removed: try again next time
+            seen = (run.path, stamp)
+            self._enqueue(lambda fresh=fresh: self._show_followed(fresh))
+
+    def _show_followed(self, fresh: RunView) -> None:
+        if self.run is not None and self.run.path == fresh.path:  # not replaced meanwhile
+            self._show_run(fresh)
 
     def _show_phase(self, i: int, *, robot: bool = True) -> None:
         """Simulation thread: phase ``i``'s numbers, Jacobian and (optionally) robot/policy."""
@@ -653,6 +691,9 @@ class Explorer:
                 self.run_md = gui.add_markdown("no run loaded")
                 self.run_path = gui.add_text("run folder", initial_value=str(cfg.run or ""))
                 self.load_run_button = gui.add_button("Load run", icon=viser.Icon.FOLDER_OPEN)
+                self.follow_box = gui.add_checkbox(
+                    "follow the run", False,
+                    hint=f"re-read the folder every {cfg.run_follow_s:g} s while it grows")
                 self.phase_slider = gui.add_slider("phase", min=0, max=1, step=1,
                                                    initial_value=0, disabled=True)
                 self.phase_policy_box = gui.add_checkbox("replay the phase's policy", True)

@@ -170,7 +170,8 @@ def explorer() -> Iterator[Explorer]:
     config = ExplorerConfig(
         sampler_workers=0, envs_per_worker=1,
         deps=DepsSettings(n_perturbations=None, horizon=3),
-        train=TrainSettings(iterations=2, batch_episodes=2, eval_episodes=1, horizon=4))
+        train=TrainSettings(iterations=2, batch_episodes=2, eval_episodes=1, horizon=4),
+        run_follow_s=0.1)
     ex = Explorer(server, config, owns_server=True).start()
     yield ex
     ex.stop()
@@ -439,26 +440,32 @@ def test_rapid_slider_events_from_two_clients_stay_consistent(ex: Explorer) -> N
         ex.policy_path.value = ex.run_path.value = ""
 
 
+def _add_phase(path: Path, phase: int, alpha: np.ndarray, obs_dim: int,
+               act_dim: int) -> np.ndarray:
+    """Phase ``phase`` of a fake DEPS run, from ``alpha``; returns where it ended."""
+    from herd_core.runs import RunDir
+
+    run = RunDir(path)
+    rng = np.random.default_rng(phase + 1)
+    end = np.clip(alpha + 0.1 + 0.05 * rng.uniform(size=alpha.size), 0.0, 1.0)
+    run.write_phase(phase, {"phase": phase, "method": "deps", "alpha_start": alpha.tolist(),
+                            "l": (end - alpha).tolist(), "target": end.tolist(),
+                            "J": rng.normal(size=alpha.size).tolist(), "status": "done",
+                            "alpha_end": end.tolist(), "train_iters_used": 2,
+                            "sim_episodes_used": 40, "success_rate": 0.7},
+                    policy=GaussianMLPPolicy.random(obs_dim, act_dim, seed=phase))
+    run.append_metric({"step": phase, "kind": "train", "phase": phase,
+                       "success_rate": 0.5 + 0.1 * phase, "sim_episodes": 40 * (phase + 1)})
+    return end
+
+
 def _write_run(path: Path, dim: int, obs_dim: int, act_dim: int) -> None:
     from herd_core.runs import RunDir
 
-    run = RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps",
-                               "alpha_dim": dim})
+    RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": dim})
     alpha = np.zeros(dim)
-    rng = np.random.default_rng(1)
-    episodes = 0
     for phase in range(3):
-        end = np.clip(alpha + 0.1 + 0.05 * rng.uniform(size=dim), 0.0, 1.0)
-        episodes += 40
-        run.write_phase(phase, {"phase": phase, "method": "deps", "alpha_start": alpha.tolist(),
-                                "l": (end - alpha).tolist(), "target": end.tolist(),
-                                "J": rng.normal(size=dim).tolist(), "status": "done",
-                                "alpha_end": end.tolist(), "train_iters_used": 2,
-                                "sim_episodes_used": 40, "success_rate": 0.7},
-                        policy=GaussianMLPPolicy.random(obs_dim, act_dim, seed=phase))
-        run.append_metric({"step": phase, "kind": "train", "phase": phase,
-                           "success_rate": 0.5 + 0.1 * phase, "sim_episodes": episodes})
-        alpha = end
+        alpha = _add_phase(path, phase, alpha, obs_dim, act_dim)
 
 
 def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Path) -> None:
@@ -496,6 +503,21 @@ def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Pa
     ex.snap_button.value = True
     ex.settle()
     np.testing.assert_allclose(ex.env.alpha, ex.run.phase_alpha(1))
+    # follow the run: a fourth phase appears while the robot and the replay stay put
+    ex.follow_box.value = True
+    try:
+        _add_phase(tmp_path / "run", 3, ex.run.phase_alpha(2), ex.replay.obs_dim,
+                   ex.replay.act_dim)
+        deadline = time.perf_counter() + 10
+        while "4 phases" not in ex.run_md.content:
+            assert time.perf_counter() < deadline, ex.run_md.content
+            time.sleep(0.05)
+        ex.settle()
+        assert len(ex.alpha_plot.data[0]) == 5 and ex.phase_slider.max == 3
+        assert list(ex.run_success_plot.data[1]) == pytest.approx([0.5, 0.6, 0.7, 0.8])
+        np.testing.assert_allclose(ex.env.alpha, ex.run.phase_alpha(1))
+    finally:
+        ex.follow_box.value = False
 
 
 def test_train_k_iterations_draws_the_success_curve(ex: Explorer) -> None:
