@@ -323,6 +323,8 @@ def _export_run(args: argparse.Namespace) -> int:
 def _status_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="transfer run folder(s)")
     p.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
+    p.add_argument("--phases", type=int, default=0, metavar="N",
+                   help="also list the last N phases (cost, check, step and Jacobian cosines)")
 
 
 def _duration(seconds: float) -> str:
@@ -334,7 +336,25 @@ def _duration(seconds: float) -> str:
     return f"{s // 3600} h {s % 3600 // 60:02d} min"
 
 
-def format_status(st) -> str:
+def _cell(value, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def format_phase_rows(rows: list[dict]) -> list[str]:
+    """The phase table of ``herd status --phases``."""
+    out = [f"  {'phase':>5}  {'‖α‖/‖1‖ from → to':<17}  {'iters':>6}  {'episodes':>8}  "
+           f"{'check':>5}  {'success':>7}  {'cos(l,1−α)':>10}  {'cos(J,J₋₁)':>10}"]
+    for r in rows:
+        iters = "skip" if r["skipped"] else _cell(r["train_iters"], ",")
+        span = f"{_cell(r['progress_start'], '.3f')} → {_cell(r['progress_end'], '.3f')}"
+        out.append(f"  {r['phase']:>5}  {span:<17}  {iters:>6}  {_cell(r['sim_episodes'], ','):>8}"
+                   f"  {_cell(r['check_success_rate'], '.2f'):>5}"
+                   f"  {_cell(r['success_rate'], '.2f'):>7}  {_cell(r['step_cos'], '+.2f'):>10}"
+                   f"  {_cell(r['jacobian_cos'], '+.2f'):>10}")
+    return out
+
+
+def format_status(st, phases: int = 0) -> str:
     """The text ``herd status`` prints for one :class:`herd_core.runs.RunStatus`."""
     import numpy as np
 
@@ -389,6 +409,8 @@ def format_status(st) -> str:
         if st.state != "finished" and left > 0 and r["distance"] > 0:
             lines.append(f"  at that pace α reaches 1 in about {_duration(3600 * left / r['distance'])}"
                          " more run time (then the target's own training)")
+    if phases > 0 and st.phase_rows:
+        lines += format_phase_rows(st.phase_rows[-phases:])
     return "\n".join(lines)
 
 
@@ -401,9 +423,9 @@ def _status_run(args: argparse.Namespace) -> int:
         except (FileNotFoundError, ValueError) as e:
             raise CLIError(str(e)) from None
         if args.json:
-            print(json.dumps(st.to_json()))
+            print(json.dumps(st.to_json(args.phases)))
         else:
-            print(("\n" if i else "") + format_status(st))
+            print(("\n" if i else "") + format_status(st, args.phases))
     return 0
 
 

@@ -342,6 +342,7 @@ class RunStatus:
     last_evaluation: dict[str, Any] | None   # the last record that evaluated the policy
     phase: dict[str, Any] | None    # the newest phases/NNNN.json
     phases_done: int
+    phase_rows: list[dict[str, Any]]  # phase_table() of every phase
     idle_s: float | None            # seconds since metrics.jsonl was last written
     # per hour of run time over the last hour of it: train_iters, sim_episodes, and how much
     # ‖1 − α‖ shrank (distance)
@@ -351,7 +352,8 @@ class RunStatus:
     def alpha(self) -> np.ndarray | None:
         return None if self.last is None else np.asarray(self.last["alpha"], dtype=np.float64)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, phases: int = 0) -> dict[str, Any]:
+        """The status as plain JSON, with the last ``phases`` rows of the phase table."""
         last = self.last or {}
         keys = ("phase", "kind", "alpha_progress", "alpha_mean", "sim_episodes", "env_steps",
                 "train_iters", "evaluations", "wall_time")
@@ -363,7 +365,43 @@ class RunStatus:
                 "success_rate": None if ev is None else ev["success_rate"],
                 "success_rate_kind": None if ev is None else ev["kind"],
                 "phases_done": self.phases_done, "idle_s": self.idle_s, "recent": self.recent,
-                "result": self.result}
+                "result": self.result,
+                "phase_table": self.phase_rows[-phases:] if phases > 0 else []}
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> float | None:
+    n = float(np.linalg.norm(a) * np.linalg.norm(b))
+    return float(a @ b) / n if n > 0 else None
+
+
+def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per phase record: where it went, what it cost, and two diagnostics of DEPS.
+
+    ``step_cos`` is the cosine between the step l and the straight line 1 − α; ``jacobian_cos``
+    the cosine between this phase's Jacobian and the previous estimated one. Two Jacobians a
+    step ξ apart should point alike; cosines that scatter around 0 (random directions in D
+    dimensions scatter by about 1/√D) say the estimates are mostly noise."""
+    from herd_core.evolution import alpha_progress
+
+    rows, previous_j = [], None
+    for p in phases:
+        start = np.asarray(p.get("alpha_start", []), dtype=np.float64)
+        end = p.get("alpha_end") or p.get("target")
+        step = p.get("l")
+        j = None if p.get("J") is None else np.asarray(p["J"], dtype=np.float64)
+        rows.append({
+            "phase": p.get("phase"), "status": p.get("status"), "skipped": bool(p.get("skipped")),
+            "progress_start": alpha_progress(start) if start.size else None,
+            "progress_end": None if end is None else alpha_progress(end),
+            "train_iters": p.get("train_iters_used"), "sim_episodes": p.get("sim_episodes_used"),
+            "check_success_rate": p.get("check_success_rate"),
+            "success_rate": p.get("success_rate"),
+            "step_cos": None if step is None or not start.size else
+            _cosine(np.asarray(step, dtype=np.float64), 1.0 - start),
+            "jacobian_cos": None if j is None or previous_j is None else _cosine(j, previous_j)})
+        if j is not None and np.any(j):
+            previous_j = j
+    return rows
 
 
 def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
@@ -401,5 +439,6 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
         idle = max(0.0, time.time() - run.metrics_path.stat().st_mtime)
     return RunStatus(path=run.path, config=run.config(), state=state, pid=pid, result=result,
                      last=last, last_evaluation=evaluation, phase=phases[-1] if phases else None,
-                     phases_done=sum(p.get("status") == "done" for p in phases), idle_s=idle,
+                     phases_done=sum(p.get("status") == "done" for p in phases),
+                     phase_rows=phase_table(phases), idle_s=idle,
                      recent=recent)

@@ -174,6 +174,23 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert):
     assert metrics[0]["alpha"] == [0.0] * D and metrics[-1]["alpha"] == [1.0] * D
     assert st.recent["distance"] * hours == pytest.approx(np.sqrt(D))
     assert "‖1 − α‖ down" in text and "at that pace" not in text
+    # the phase table: one row per phase, the cosines of the step and of successive Jacobians
+    rows = st.phase_rows
+    assert [r["phase"] for r in rows] == [p["phase"] for p in phases]
+    with_j = [i for i, p in enumerate(phases) if p.get("J") is not None]
+    assert rows[with_j[0]]["jacobian_cos"] is None
+    j0, j1 = (np.array(phases[i]["J"]) for i in with_j[:2])
+    assert rows[with_j[1]]["jacobian_cos"] == pytest.approx(
+        j0 @ j1 / np.linalg.norm(j0) / np.linalg.norm(j1))
+    for r, p in zip(rows, phases, strict=True):
+        a0, step = np.array(p["alpha_start"]), np.array(p["l"])
+        if np.linalg.norm(1 - a0) > 0:
+            assert r["step_cos"] == pytest.approx(
+                step @ (1 - a0) / np.linalg.norm(step) / np.linalg.norm(1 - a0))
+        assert r["skipped"] == bool(p.get("skipped"))
+    table = format_status(st, phases=2).splitlines()
+    assert "cos(J,J₋₁)" in table[-3] and table[-1].split()[0] == str(phases[-1]["phase"])
+    assert len(st.to_json(phases=2)["phase_table"]) == 2
 
 
 def test_status_of_a_new_run_and_of_other_folders(tmp_path, capsys):
