@@ -356,25 +356,45 @@ def format_phase_rows(rows: list[dict]) -> list[str]:
 
 def format_status(st, phases: int = 0) -> str:
     """The text ``herd status`` prints for one :class:`herd_core.runs.RunStatus`."""
+
+
+    c, last = st.config, st.last
+    transfer = last is None or "alpha" in last   # herd expert runs share the folder format
+    method = c.get("method") or ("expert" if str(c.get("kind", "")).startswith("herd-expert")
+                                 else "?")
+    head = (f"{st.path}: {method} on {c.get('task')} / {c.get('robot')}, seed "
+            f"{c.get('seed')}: {st.state}")
+    if st.state == "running":
+        head += f" (pid {st.pid})"
+    if st.result is not None and isinstance(st.result.get("success_rate"), int | float):
+        head += (f" ({'α = 1, ' if transfer else ''}success {st.result['success_rate']:.3f}"
+                 f" after {st.result.get('sim_episodes', 0):,} episodes)")
+    if st.idle_s is not None:
+        head += f", last record {_duration(st.idle_s)} ago"
+    if last is None:
+        return head + "\n  no step recorded yet"
+    lines = [head]
+    if transfer:
+        lines += _transfer_lines(st)
+    elif last.get("curriculum_stage") is not None:
+        lines.append(f"  curriculum stage {last['curriculum_stage']} (episodes start at "
+                     f"{last.get('curriculum_start')}), its success "
+                     f"{_cell(last.get('stage_success_rate'), '.2f')}")
+    _count_lines(st, lines, transfer)
+    if phases > 0 and st.phase_rows:
+        lines += format_phase_rows(st.phase_rows[-phases:])
+    return "\n".join(lines)
+
+
+def _transfer_lines(st) -> list[str]:
     import numpy as np
 
     from herd_core.assembly.parameters import parameter_group, parameter_names
     from herd_core.evolution import alpha_progress
 
     c, last = st.config, st.last
-    head = (f"{st.path}: {c.get('method')} on {c.get('task')} / {c.get('robot')}, seed "
-            f"{c.get('seed')}: {st.state}")
-    if st.state == "running":
-        head += f" (pid {st.pid})"
-    if st.result is not None:
-        head += (f" (α = 1, success {st.result.get('success_rate'):.3f} after "
-                 f"{st.result.get('sim_episodes'):,} episodes)")
-    if st.idle_s is not None:
-        head += f", last record {_duration(st.idle_s)} ago"
-    if last is None:
-        return head + "\n  no step recorded yet"
     a = np.asarray(last["alpha"], dtype=np.float64)
-    lines = [head]
+    lines = []
     phase = st.phase if st.phase is not None and st.phase.get("phase") == last["phase"] else None
     where = f"phase {last['phase']} ({last['kind']}, {last['e']} iterations into the phase)"
     if phase is not None and phase.get("target") is not None:
@@ -393,25 +413,35 @@ def format_status(st, phases: int = 0) -> str:
                 groups.setdefault(parameter_group(name), []).append(float(v))
             lines.append("  group means: " + ", ".join(f"{g} {np.mean(v):.2f}"
                                                         for g, v in groups.items()))
+    return lines
+
+
+def _count_lines(st, lines: list[str], transfer: bool) -> None:
+    import numpy as np
+
+    c, last = st.config, st.last
     ev = st.last_evaluation
     if ev is not None:
-        lines.append(f"  last evaluation: success {ev['success_rate']:.3f} ({ev['kind']}, "
-                     f"{c.get('eval_episodes')} deterministic episodes; q = {c.get('q')})")
+        how = (f"{c.get('eval_episodes')} deterministic episodes; q = {c.get('q')}" if transfer
+               else "deterministic")
+        lines.append(f"  last evaluation: success {ev['success_rate']:.3f} ({ev['kind']}, {how})")
     lines.append(f"  {last['train_iters']:,} NPG iterations, {last['sim_episodes']:,} simulation "
                  f"episodes ({last.get('evaluations', 0):,} evaluations), "
                  f"{last['env_steps']:,} env steps, {_duration(float(last['wall_time']))} of run time")
-    if st.recent is not None:
-        r = st.recent
-        lines.append(f"  recently, per hour of run time: {r['train_iters']:,.0f} iterations, "
-                     f"{r['sim_episodes']:,.0f} episodes, ‖1 − α‖ "
-                     f"{'down' if r['distance'] >= 0 else 'up'} {abs(r['distance']):.3f}")
-        left = float(np.linalg.norm(1.0 - a))
-        if st.state != "finished" and left > 0 and r["distance"] > 0:
-            lines.append(f"  at that pace α reaches 1 in about {_duration(3600 * left / r['distance'])}"
-                         " more run time (then the target's own training)")
-    if phases > 0 and st.phase_rows:
-        lines += format_phase_rows(st.phase_rows[-phases:])
-    return "\n".join(lines)
+    r = st.recent
+    if r is None:
+        return
+    text = (f"  recently, per hour of run time: {r['train_iters']:,.0f} iterations, "
+            f"{r['sim_episodes']:,.0f} episodes")
+    if "distance" not in r:
+        lines.append(text)
+        return
+    lines.append(text + f", ‖1 − α‖ {'down' if r['distance'] >= 0 else 'up'} "
+                        f"{abs(r['distance']):.3f}")
+    left = float(np.linalg.norm(1.0 - np.asarray(last["alpha"], dtype=np.float64)))
+    if st.state != "finished" and left > 0 and r["distance"] > 0:
+        lines.append(f"  at that pace α reaches 1 in about {_duration(3600 * left / r['distance'])}"
+                     " more run time (then the target's own training)")
 
 
 def _status_run(args: argparse.Namespace) -> int:

@@ -344,8 +344,8 @@ class RunStatus:
     phases_done: int
     phase_rows: list[dict[str, Any]]  # phase_table() of every phase
     idle_s: float | None            # seconds since metrics.jsonl was last written
-    # per hour of run time over the last hour of it: train_iters, sim_episodes, and how much
-    # ‖1 − α‖ shrank (distance)
+    # per hour of run time over the last hour of it: train_iters, sim_episodes, and (for a
+    # transfer) how much ‖1 − α‖ shrank (distance)
     recent: dict[str, float] | None
 
     @property
@@ -431,9 +431,10 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
         if dt > 0:
             recent = {key: 3600.0 * (last[key] - first[key]) / dt
                       for key in ("train_iters", "sim_episodes")}
-            gone = (np.linalg.norm(1.0 - np.asarray(first["alpha"], dtype=np.float64))
-                    - np.linalg.norm(1.0 - np.asarray(last["alpha"], dtype=np.float64)))
-            recent["distance"] = 3600.0 * float(gone) / dt
+            if "alpha" in first and "alpha" in last:   # a transfer (not a herd expert run)
+                gone = (np.linalg.norm(1.0 - np.asarray(first["alpha"], dtype=np.float64))
+                        - np.linalg.norm(1.0 - np.asarray(last["alpha"], dtype=np.float64)))
+                recent["distance"] = 3600.0 * float(gone) / dt
     idle = None
     if run.metrics_path.is_file() and last is not None:
         idle = max(0.0, time.time() - run.metrics_path.stat().st_mtime)

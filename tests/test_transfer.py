@@ -199,6 +199,22 @@ def test_status_of_a_new_run_and_of_other_folders(tmp_path, capsys):
     st = run_status(tmp_path / "new")
     assert (st.state, st.last, st.idle_s, st.recent) == ("not started", None, None, None)
     assert "no step recorded yet" in format_status(st)
+    # a herd expert run shares the folder format but has no α
+    expert = RunDir.create(tmp_path / "expert", {"kind": "herd-expert-v1", "task": "door",
+                                                 "robot": "adroit", "seed": 3})
+    for k in range(3):
+        expert.append_metric({"step": k, "kind": "dapg", "curriculum_stage": k,
+                              "curriculum_start": f"demo frames {9 - k}-{10 - k} of 10",
+                              "stage_success_rate": 0.5, "success_rate": 0.25 * k,
+                              "sim_episodes": 10 * (k + 1), "env_steps": 2000 * (k + 1),
+                              "train_iters": k + 1, "evaluations": k + 1,
+                              "wall_time": 60.0 * (k + 1)})
+    text = format_status(run_status(tmp_path / "expert"))
+    assert "expert on door / adroit, seed 3: stopped" in text
+    assert "curriculum stage 2 (episodes start at demo frames 7-8 of 10)" in text
+    assert "last evaluation: success 0.500 (dapg" in text and "3 NPG iterations" in text
+    assert "per hour of run time: 60 iterations, 600 episodes\n" in text + "\n"
+    assert "α" not in text
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "config.json").write_text('{"format": "something-else"}')
     for folder, message in (("other", "not a herd run"), ("absent", "no config.json")):
