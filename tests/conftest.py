@@ -5,6 +5,11 @@ from pathlib import Path
 import pytest
 
 from herd_core.assets import shared_data_dir
+from herd_core.mujoco_warnings import route_mujoco_warnings
+
+# The test session is an entry point like the CLI: no MUJOCO_LOG.TXT in the checkout, and
+# MuJoCo's other warnings show in pytest's warning summary.
+route_mujoco_warnings()
 
 
 @pytest.fixture

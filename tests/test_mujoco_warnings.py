@@ -24,12 +24,14 @@ def test_other_warnings_become_python_warnings():
     model = mujoco.MjModel.from_xml_string(FREE_BODY)
     data = mujoco.MjData(model)
     data.qpos[0] = np.nan
+    before = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(None)
     route_mujoco_warnings()
     try:
         with pytest.warns(RuntimeWarning, match="MuJoCo: Nan, Inf or huge value in QPOS"):
             mujoco.mj_step(model, data)
     finally:
-        mujoco.set_mju_user_warning(None)
+        mujoco.set_mju_user_warning(before)
 
 
 def test_a_command_prints_no_assembly_warning_and_leaves_no_log(tmp_path):
