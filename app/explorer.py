@@ -344,8 +344,8 @@ class Explorer:
                 seen = None
                 continue
             try:
-                stamp = tuple(int(x) for p in (run.path / "metrics.jsonl", run.path / "phases")
-                              for x in (p.stat().st_mtime_ns, p.stat().st_size))
+                stats = [(run.path / name).stat() for name in ("metrics.jsonl", "phases")]
+                stamp = tuple(x for s in stats for x in (s.st_mtime_ns, s.st_size))
                 if seen == (run.path, stamp):
                     continue
                 fresh = load_run(run.path)

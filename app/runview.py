@@ -73,10 +73,9 @@ class RunView:
         c = self.config
         episodes = self.metrics[-1].get("sim_episodes", 0) if self.metrics else 0
         iters = self.metrics[-1].get("train_iters", 0) if self.metrics else 0
-        from herd_core.runs import lock_holder
+        from herd_core.runs import lock_holder, run_state
 
-        status = ("finished" if self.result else
-                  "running" if lock_holder(self.path) is not None else "stopped")
+        status = run_state(lock_holder(self.path), started=True, finished=bool(self.result))
         return (f"**run** `{self.path.name}`: {c.get('method', '?')} on {c.get('task', '?')} / "
                 f"{c.get('robot', '?')}, {len(self.phases)} phases, {episodes} episodes, "
                 f"{iters} NPG iterations, {status}")

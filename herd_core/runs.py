@@ -348,10 +348,6 @@ class RunStatus:
     # transfer) how much ‖1 − α‖ shrank (distance)
     recent: dict[str, float] | None
 
-    @property
-    def alpha(self) -> np.ndarray | None:
-        return None if self.last is None else np.asarray(self.last["alpha"], dtype=np.float64)
-
     def to_json(self, phases: int = 0) -> dict[str, Any]:
         """The status as plain JSON, with the last ``phases`` rows of the phase table."""
         last = self.last or {}
@@ -404,6 +400,17 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def run_state(pid: int | None, *, started: bool, finished: bool) -> str:
+    """"running" (``pid`` holds the lock), "not started", "finished" (result.json: written
+    only when α = 1 and the success rate reached the target) or "stopped" (killed, or out of
+    its --max-iters budget: resumable)."""
+    if pid is not None:
+        return "running"
+    if not started:
+        return "not started"
+    return "finished" if finished else "stopped"
+
+
 def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
     """Read ``path`` (nothing is written; the run may be going on) into a :class:`RunStatus`.
     ``recent`` rates are over the last ``recent_s`` seconds of the run's own ``wall_time``
@@ -415,14 +422,7 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
     result = read_json(result_path) if result_path.is_file() else None
     last = metrics[-1] if metrics else None
     pid = lock_holder(run.path)
-    if pid is not None:
-        state = "running"
-    elif last is None:
-        state = "not started"
-    elif result is not None:   # written only when α = 1 and the success rate reached 80 %
-        state = "finished"
-    else:
-        state = "stopped"      # killed, or stopped by its --max-iters budget: resumable
+    state = run_state(pid, started=last is not None, finished=result is not None)
     evaluation = next((m for m in reversed(metrics) if m.get("success_rate") is not None), None)
     recent = None
     if last is not None:
