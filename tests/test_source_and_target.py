@@ -185,3 +185,46 @@ def test_alpha_one_arm_reaches_and_gripper_closes(robot):
         env.step(a)
     closed = d.qpos[adr].copy()
     assert np.all((closed - opened) * sign > 0.2 * width), (opened, closed)
+
+
+def _robot_self_contacts(env) -> list[str]:
+    m, d = env.model, env.data
+    asm = env.evolvable.assembly
+    robot = {m.body(b).id for b in asm.arm.bodies}
+    robot |= {m.body(b).id for part in asm.gripper.part_bodies.values() for b in part}
+    out = []
+    for c in d.contact[:d.ncon]:
+        b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+        if b1 in robot and b2 in robot:
+            out.append(f"{m.geom(c.geom1).name}/{m.geom(c.geom2).name} at {c.dist:.2g}")
+    return out
+
+
+@pytest.mark.parametrize("robot", herd_core.ROBOTS)
+@pytest.mark.parametrize("a", [0.0, 1.0])
+def test_robot_parts_do_not_touch_each_other_at_reset(robot, a):
+    """robosuite's model never lets its fingers, gripper, flange or base links collide (parent
+    filter); on the hand they are no longer parent and child, so the assembly must say so."""
+    env = herd_core.make_env("door", robot, alpha=a)
+    env.reset(seed=0)
+    mujoco.mj_forward(env.model, env.data)
+    assert _robot_self_contacts(env) == []
+
+
+def test_a_robot_and_its_neighbour_1e_7_away_move_alike():
+    """Episodes must depend smoothly on α. The Sawyer's base and link 0 touch at distance
+    exactly 0; while that contact was live, 1e-7 in α decided whether it braked j0, by 2 mrad
+    in the first step, and a robot's success rate jumped between 0.23 and 0.73."""
+    rng = np.random.default_rng(0)
+    dim = herd_core.evolution_space("sawyer").dim
+    alphas = [np.full(dim, 0.5)] + [rng.uniform(0.2, 0.8, dim) for _ in range(3)]
+    for alpha in alphas:
+        qpos = []
+        for k in (0, 1):
+            env = herd_core.make_env("door", "sawyer", alpha=alpha + k * 1e-7)
+            env.reset(seed=0)
+            act = np.random.default_rng(1).uniform(-1, 1, (5,) + env.action_space.shape)
+            for u in act:
+                env.step(u)
+            qpos.append(env.data.qpos.copy())
+        assert np.abs(qpos[0] - qpos[1]).max() < 1e-5, alpha

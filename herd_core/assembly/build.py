@@ -16,7 +16,8 @@ The assembly is a *superset* model whose topology never changes along the evolut
 * the robot's torque motors become joint position servos (kp/kv below, force-limited to
   robosuite's torque limits) with gravity compensation on the arm links, driven by the
   end-effector controller of :mod:`herd_core.control`;
-* every hand–robot (and hand–gripper) body pair excluded from collision.
+* every hand–robot (and hand–gripper) body pair excluded from collision, and the robot's own
+  pairs that robosuite's model never lets collide (:func:`targets.self_collision_excludes`).
 
 What α changes is data on the compiled model (:mod:`herd_core.assembly.parameters`).
 """
@@ -294,11 +295,11 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
     for hb in hand_bodies:
         for rb in robot_bodies:
             scene.add_exclude(bodyname1=hb, bodyname2=rb)
-    # In robosuite each finger is a child of the gripper body it hangs from, and MuJoCo skips
-    # parent-child contacts; riding on the knuckles they are no longer related, so say it.
-    for fb in finger_map.values():
-        parent = gm.body(int(gm.body_parentid[gm.body(fb).id])).name
-        scene.add_exclude(bodyname1=parent, bodyname2=fb)
+    # The robot's own pairs that MuJoCo's parent filter skips in robosuite (the fingers and
+    # their gripper, the gripper and the flange), which riding on the hand no longer relates,
+    # and the Sawyer base / link 0 pair that touches at distance 0 (see the function).
+    for b1, b2 in targets.self_collision_excludes(robot):
+        scene.add_exclude(bodyname1=b1, bodyname2=b2)
 
     home_q = _polish_home(scene, arm_info.joint_names, h_pose,
                           np.asarray(placement.HOME_QPOS[(task.scene_key, robot)], float))

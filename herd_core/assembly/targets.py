@@ -106,6 +106,31 @@ def robosuite_reference_model(robot: str, *, with_gripper: bool = True) -> mujoc
         return world.get_model(mode="mujoco")
 
 
+def self_collision_excludes(robot: str) -> tuple[tuple[str, str], ...]:
+    """Body pairs of robosuite's arm + gripper that must never collide with each other.
+
+    MuJoCo's parent filter skips a body pair that shares a weld, or where one body is welded to
+    the other's parent. robosuite's model relies on it: the fingers of the Jaco hand overlap its
+    palm by 13 mm, and the gripper touches the flange. The assembly re-parents the gripper onto
+    the ADROIT palm and knuckles, so those relations are gone and must be stated as excludes.
+
+    The filter's one exception, a parent welded to the world, is not kept: robosuite's Sawyer
+    base (``robot0_right_arm_base_link``, static) and link 0 (``robot0_right_l0``, on j0) touch
+    at distance exactly 0 in every posture. Whether that contact is active flips with changes of
+    1e-7 in the state and brakes j0 by milliradians within a step, so one robot's success rate
+    became a coin toss shared by all its episodes. The pair is excluded; nothing else changes.
+    """
+    m = robosuite_reference_model(robot)
+    weld = m.body_weldid
+    parent_weld = weld[m.body_parentid]
+    pairs = []
+    for a in range(1, m.nbody):
+        for b in range(a + 1, m.nbody):
+            if weld[a] == weld[b] or weld[a] == parent_weld[b] or weld[b] == parent_weld[a]:
+                pairs.append((m.body(a).name, m.body(b).name))
+    return tuple(pairs)
+
+
 # --------------------------------------------------------------------------------------------
 # Arms
 # --------------------------------------------------------------------------------------------
