@@ -46,6 +46,16 @@ def _int_tuple(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected 0 or more, got {n}")
+    return n
+
+
 def _override_fields() -> list[tuple[str, Any]]:
     from herd_core.transfer import TransferConfig
 
@@ -323,7 +333,7 @@ def _export_run(args: argparse.Namespace) -> int:
 def _status_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="transfer run folder(s)")
     p.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
-    p.add_argument("--phases", type=int, default=0, metavar="N",
+    p.add_argument("--phases", type=_count, default=0, metavar="N",
                    help="also list the last N phases (cost, check, step and Jacobian cosines)")
 
 

@@ -430,6 +430,9 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
     assert st["sim_episodes"] == RunDir(out).metrics()[-1]["sim_episodes"]
     assert cli_main(["status", str(tmp_path / "none")]) == 2
     assert "not a herd run folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["status", "--phases", "-1", str(out)])
+    assert exit_info.value.code == 2 and "expected 0 or more" in capsys.readouterr().err
     np.save(tmp_path / "a.npy", np.full(D, 0.5))
     for alpha in ("0", "0.5", str(tmp_path / "a.npy")):
         assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
