@@ -469,6 +469,66 @@ def _status_run(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- compare ------------------------------------------------------------------------------------
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or any(not 0.0 < v <= 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected numbers in (0, 1], got {text!r}")
+    return values
+
+
+def _compare_arguments(p: argparse.ArgumentParser) -> None:
+    from herd_core.runs import MILESTONES
+
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="transfer run folder(s)")
+    p.add_argument("--at", type=_fractions, default=MILESTONES, metavar="A,A,...",
+                   help="values of ‖α‖/‖1‖ to report (default "
+                        + ",".join(f"{a:g}" for a in MILESTONES) + ")")
+    p.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
+
+
+def _compare_run(args: argparse.Namespace) -> int:
+    from herd_core.runs import RunDir, progress_milestones, run_status
+
+    table = []
+    for path in args.runs:
+        try:
+            st = run_status(path)
+            rows = progress_milestones(RunDir.read_only(path).metrics(), args.at)
+        except (FileNotFoundError, ValueError) as e:
+            raise CLIError(f"{path}: {e}") from None
+        c = st.config
+        table.append((Path(path).resolve().name, f"{c.get('method')}, {st.state}", rows, st))
+        if args.json:
+            print(json.dumps({"run": str(path), "state": st.state, "method": c.get("method"),
+                              "milestones": dict(zip(map(str, args.at), rows, strict=True)),
+                              "result": st.result}))
+    if args.json:
+        return 0
+    width = max(30, *(len(name) + 2 for name, *_ in table))
+    print("         " + "".join(f"{name:>{width}}" for name, *_ in table))
+    print("‖α‖/‖1‖  " + "".join(f"{how:>{width}}" for _, how, *_ in table))
+    for i, a in enumerate(args.at):
+        cells = []
+        for *_, rows, _ in table:
+            r = rows[i]
+            cells.append("-" if r is None else
+                         f"{r['sim_episodes']:,} eps {r['train_iters']:,} it "
+                         f"{float(r['wall_time']) / 3600:.2f} h")
+        print(f"{a:>7g}  " + "".join(f"{c:>{width}}" for c in cells))
+    print("(episodes and NPG iterations when the run first reached each ‖α‖/‖1‖, and its run "
+          "time; the paper's metric is the cost of reaching α = 1 with the target's success)")
+    for name, _, _, st in table:
+        if st.result is not None:
+            r = st.result
+            print(f"{name}: finished, {r.get('sim_episodes', 0):,} episodes, "
+                  f"{r.get('train_iters', 0):,} iterations, success {r.get('success_rate')}")
+    return 0
+
+
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 COMMANDS: dict[str, Command] = {
     "transfer": ("transfer a policy from the source robot to a target robot",
@@ -479,6 +539,8 @@ COMMANDS: dict[str, Command] = {
     "export": ("write the robot F(alpha) as a standalone MJCF file", _export_arguments, _export_run),
     "status": ("where transfer runs stand: state, phase, alpha, success, episodes, iterations",
                _status_arguments, _status_run),
+    "compare": ("what transfer runs paid to get how far: episodes, iterations and run time at "
+                "each value of ‖α‖/‖1‖", _compare_arguments, _compare_run),
     # (help, add_arguments, run) from a stdlib-only module: torch loads when the command runs
     "expert": __import__("herd_core.expert_cli", fromlist=["COMMAND"]).COMMAND,
 }

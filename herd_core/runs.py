@@ -400,6 +400,31 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+MILESTONES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+def progress_milestones(metrics: list[dict[str, Any]], thresholds=MILESTONES
+                        ) -> list[dict[str, Any] | None]:
+    """For each threshold t, the first metrics record with ‖α‖/‖1‖ ≥ t, as its counts
+    (``sim_episodes``, ``train_iters``, ``wall_time``, ``phase``); None where the run has not
+    got there. What it cost a run to get how far: comparable across methods and runs."""
+    from herd_core.evolution import alpha_progress
+
+    out: list[dict[str, Any] | None] = [None] * len(thresholds)
+    todo = sorted(range(len(thresholds)), key=lambda i: thresholds[i])
+    for m in metrics:
+        if not todo:
+            break
+        if "alpha" not in m:
+            raise ValueError("not a transfer run: its metrics have no alpha")
+        progress = m.get("alpha_progress")
+        progress = alpha_progress(m["alpha"]) if progress is None else float(progress)
+        while todo and progress >= thresholds[todo[0]] - 1e-12:
+            out[todo.pop(0)] = {k: m.get(k) for k in ("sim_episodes", "train_iters", "wall_time",
+                                                      "phase")}
+    return out
+
+
 def run_state(pid: int | None, *, started: bool, finished: bool) -> str:
     """"running" (``pid`` holds the lock), "not started", "finished" (result.json: written
     only when α = 1 and the success rate reached the target) or "stopped" (killed, or out of

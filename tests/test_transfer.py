@@ -18,7 +18,7 @@ import pytest
 from herd_core.cli import format_status
 from herd_core.cli import main as cli_main
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir, run_status
+from herd_core.runs import RunDir, progress_milestones, run_status
 from herd_core.sampler import Batch, Trajectory
 from herd_core.transfer import TransferConfig, run
 
@@ -130,7 +130,7 @@ def test_errors_before_any_simulation(tmp_path, npz_expert):
 
 
 # -- the algorithm, on the synthetic sampler ----------------------------------------------------
-def test_deps_follows_algorithm_1(tmp_path, npz_expert):
+def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     fake = FakeSampler()
     res = run(_fake_cfg(npz_expert, max_iters=200), tmp_path / "r", sampler_factory=lambda c: fake)
     assert res.status == "done" and fake.closed
@@ -188,6 +188,13 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert):
             assert r["step_cos"] == pytest.approx(
                 step @ (1 - a0) / np.linalg.norm(step) / np.linalg.norm(1 - a0))
         assert r["skipped"] == bool(p.get("skipped"))
+    # herd compare: a finished run reached every milestone; α = 1 on its last training stretch
+    milestones = progress_milestones(metrics)
+    assert milestones[-1] == {k: next(m for m in metrics if m["alpha_progress"] >= 1 - 1e-12)[k]
+                              for k in ("sim_episodes", "train_iters", "wall_time", "phase")}
+    assert cli_main(["compare", str(tmp_path / "r")]) == 0
+    text = capsys.readouterr().out
+    assert "deps, finished" in text and f"{res.sim_episodes:,} episodes" in text
     table = format_status(st, phases=2).splitlines()
     assert "cos(J,J₋₁)" in table[-3] and table[-1].split()[0] == str(phases[-1]["phase"])
     assert len(st.to_json(phases=2)["phase_table"]) == 2
@@ -430,6 +437,13 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
     assert st["sim_episodes"] == RunDir(out).metrics()[-1]["sim_episodes"]
     assert cli_main(["status", str(tmp_path / "none")]) == 2
     assert "not a herd run folder" in capsys.readouterr().err
+    # herd compare: the cost of each milestone reached, "-" for the others
+    assert cli_main(["compare", "--at", "0.5,1", str(out)]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert "revolver, stopped" in rows[1] and rows[2].split() == ["0.5", "-"]
+    with pytest.raises(SystemExit) as exit_info:
+        cli_main(["compare", "--at", "0,0.5", str(out)])
+    assert exit_info.value.code == 2 and "in (0, 1]" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:
         cli_main(["status", "--phases", "-1", str(out)])
     assert exit_info.value.code == 2 and "expected 0 or more" in capsys.readouterr().err
@@ -442,3 +456,19 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
         assert len(res["successes"]) == 1
     assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
                      str(dapg_expert), "--alpha", "2", "--episodes", "1"]) == 2
+
+
+def test_progress_milestones_are_the_first_records_past_each_value():
+    def record(progress, episodes):
+        return {"alpha": [progress, progress], "alpha_progress": progress,
+                "sim_episodes": episodes, "train_iters": episodes // 10, "wall_time": episodes / 5,
+                "phase": episodes // 100}
+
+    metrics = [record(0.0, 10), record(0.25, 20), record(0.2, 30), record(0.55, 40)]
+    got = progress_milestones(metrics, (0.5, 0.1, 0.2, 0.25, 0.9))
+    assert [None if g is None else g["sim_episodes"] for g in got] == [40, 20, 20, 20, None]
+    # records without alpha_progress (older runs) are measured from alpha
+    del metrics[1]["alpha_progress"]
+    assert progress_milestones(metrics, (0.25,))[0]["sim_episodes"] == 20
+    with pytest.raises(ValueError, match="not a transfer run"):
+        progress_milestones([{"sim_episodes": 1, "train_iters": 1, "wall_time": 1.0}], (0.5,))
