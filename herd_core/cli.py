@@ -564,10 +564,19 @@ def main(argv: Sequence[str] | None = None, commands: dict[str, Command] | None 
 
     route_mujoco_warnings()
     try:
-        return commands[args.command][2](args)
+        code = commands[args.command][2](args)
+        sys.stdout.flush()   # inside the try: a closed pipe surfaces here, not at exit
+        return code
     except CLIError as e:
         print(f"herd: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader went away (``herd status RUN | head``): stop quietly, as Unix tools do; point
+        # stdout at /dev/null so that the interpreter's final flush does not raise again
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

@@ -472,3 +472,16 @@ def test_progress_milestones_are_the_first_records_past_each_value():
     assert progress_milestones(metrics, (0.25,))[0]["sim_episodes"] == 20
     with pytest.raises(ValueError, match="not a transfer run"):
         progress_milestones([{"sim_episodes": 1, "train_iters": 1, "wall_time": 1.0}], (0.5,))
+
+
+def test_status_into_a_closed_pipe_stops_quietly(tmp_path):
+    """``herd status RUN | head`` : no traceback when the reader has gone."""
+    RunDir.create(tmp_path / "new", {"task": "door", "robot": "sawyer", "method": "deps",
+                                     "seed": 0, "alpha_dim": D})
+    read, write = os.pipe()
+    os.close(read)
+    proc = subprocess.run([sys.executable, "-m", "herd_core.cli", "status", str(tmp_path / "new")],
+                          stdout=write, stderr=subprocess.PIPE, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    os.close(write)
+    assert proc.returncode == 1 and proc.stderr == ""
