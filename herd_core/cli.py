@@ -491,13 +491,13 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _compare_run(args: argparse.Namespace) -> int:
-    from herd_core.runs import RunDir, progress_milestones, run_status
+    from herd_core.runs import progress_milestones, run_status
 
     table = []
     for path in args.runs:
         try:
             st = run_status(path)
-            rows = progress_milestones(RunDir.read_only(path).metrics(), args.at)
+            rows = progress_milestones(st.metrics, args.at)
         except (FileNotFoundError, ValueError) as e:
             raise CLIError(f"{path}: {e}") from None
         c = st.config

@@ -46,7 +46,7 @@ import os
 import tempfile
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -347,6 +347,7 @@ class RunStatus:
     # per hour of run time over the last hour of it: train_iters, sim_episodes, and (for a
     # transfer) how much ‖1 − α‖ shrank (distance)
     recent: dict[str, float] | None
+    metrics: list[dict[str, Any]] = field(default_factory=list, repr=False)   # every record
 
     def to_json(self, phases: int = 0) -> dict[str, Any]:
         """The status as plain JSON, with the last ``phases`` rows of the phase table."""
@@ -467,4 +468,4 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
                      last=last, last_evaluation=evaluation, phase=phases[-1] if phases else None,
                      phases_done=sum(p.get("status") == "done" for p in phases),
                      phase_rows=phase_table(phases), idle_s=idle,
-                     recent=recent)
+                     recent=recent, metrics=metrics)
