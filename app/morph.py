@@ -7,8 +7,9 @@ scale of a mesh is read off those: the half-extent of the body's bound collision
 measured along the mesh geom's own axes, now versus at the end of the evolution where
 the mesh is true to size (α = 0 for ADROIT's meshes, α = 1 for the gripper's, whichever end
 has the larger collision volume). A body with no bound collision geometry but a bound mass
-(a finger's knuckle) scales uniformly with the cube root of its mass ratio. Everything else
-is rigid.
+(a finger's knuckle) scales uniformly with the cube root of its mass ratio. A body whose
+collision geometry is a mesh hull that the evolution scales (Jaco's gripper) scales its
+visual meshes by the hull's own factor. Everything else is rigid.
 
 Nothing here imports viser or touches a scene: :mod:`app.explorer` hands the results to
 :class:`app.scene.MujocoScene`.
@@ -101,6 +102,13 @@ class _ExtentRule:
 
 
 @dataclass(frozen=True)
+class _HullRule:
+    geom: int                # the mesh geom
+    hull: int                # the collision hull of its body, scaled by the evolution
+    reference: float         # the hull's bounding radius at true size
+
+
+@dataclass(frozen=True)
 class _MassRule:
     geom: int
     body: int
@@ -125,10 +133,21 @@ class MeshMorph:
         types = np.asarray(model.geom_type)
         bodies = np.asarray(model.geom_bodyid)
         self.extent_rules: list[_ExtentRule] = []
+        self.hull_rules: list[_HullRule] = []
         self.mass_rules: list[_MassRule] = []
+        hull_of_body = {}
+        for p in space.parameters:
+            for h in p.hulls:
+                hid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, h.geom)
+                hull_of_body[int(bodies[hid])] = (hid, h.rbound)
         for g in np.flatnonzero(types == _MESH):
             g = int(g)
             b = int(bodies[g])
+            if b in hull_of_body:    # the body's own hull says how big the part is now
+                hid, rbound = hull_of_body[b]
+                if hid != g and rbound > _TINY:
+                    self.hull_rules.append(_HullRule(g, hid, rbound))
+                continue
             coll = np.array([c for c in np.flatnonzero(bodies == b)
                              if types[c] != _MESH and int(c) in sizes.elements], dtype=np.int64)
             if coll.size:
@@ -141,6 +160,7 @@ class MeshMorph:
                 if ref > 0.0:
                     self.mass_rules.append(_MassRule(g, b, ref))
         self.scaled_geoms = frozenset([r.geom for r in self.extent_rules]
+                                      + [r.geom for r in self.hull_rules]
                                       + [r.geom for r in self.mass_rules])
 
     def scale(self, model: mujoco.MjModel) -> np.ndarray:
@@ -151,6 +171,8 @@ class MeshMorph:
                                   model.geom_quat[r.geom])
             ratio = np.where(r.reference > _TINY, now / np.maximum(r.reference, _TINY), 1.0)
             out[r.geom] = ratio
+        for r in self.hull_rules:
+            out[r.geom] = float(model.geom_rbound[r.hull]) / r.reference
         for r in self.mass_rules:
             out[r.geom] = (max(float(model.body_mass[r.body]), 0.0) / r.reference) ** (1 / 3)
         return out

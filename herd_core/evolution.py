@@ -92,26 +92,34 @@ class FieldBinding:
 
 
 @dataclass(frozen=True)
-class SwitchBinding:
-    """An integer field that flips when its parameter passes a threshold.
+class HullBinding:
+    """A growing collision mesh (its convex hull) scaled about its own frame, ``scale`` times
+    its true size: ``source`` at α_i = 0, ``target`` at α_i = 1.
 
-    Only used for collision flags of mesh collision geoms, whose size cannot change in place:
-    they collide once their part has grown past ``threshold`` (the one discontinuity).
+    The compiler cannot scale a mesh of a compiled model, so the binding carries the true-size
+    geometry and writes it, scaled, into every model field that holds it: ``mesh_vert`` of the
+    geom's own mesh (one mesh per hull: the assembly gives each its own copy), and the geom's
+    ``geom_aabb``, ``geom_rbound`` and ``geom_size``. What else describes the hull is vertex
+    indices and directions (hull graph, polygons, normals, extreme-point tables), which a
+    uniform scale leaves alone.
+    The mesh's own bounding-volume tree is left at true size: it serves the mid-phase (off in
+    the assembly) and ray casts, never the convex collision.
     """
 
-    kind: str
-    name: str
-    attr: str            # contype | conaffinity
-    threshold: float
-    off: int
-    on: int
+    geom: str
+    mesh: str
+    source: float
+    target: float
+    vert: np.ndarray = field(repr=False, compare=False)       # (nvert, 3), true size
+    aabb: np.ndarray = field(repr=False, compare=False)       # (6,) centre, half-sizes
+    rbound: float = field(repr=False, compare=False, default=0.0)
+    size: np.ndarray = field(repr=False, compare=False, default_factory=lambda: np.zeros(3))
 
-    @property
-    def model_field(self) -> str:
-        return f"{_KINDS[self.kind][0]}_{self.attr}"
+    def scale(self, a: float) -> float:
+        return self.source + a * (self.target - self.source)
 
-    def value(self, a: float) -> int:
-        return self.on if a >= self.threshold else self.off
+    def describe(self) -> str:
+        return f"mesh hull({self.geom}) ×{self.source:g}→{self.target:g}"
 
 
 @dataclass(frozen=True)
@@ -125,7 +133,7 @@ class EvolutionParameter:
     theta_source: float              # θ_S of the headline quantity
     theta_target: float              # θ_T
     bindings: tuple[FieldBinding, ...] = field(repr=False)
-    switches: tuple[SwitchBinding, ...] = field(default=(), repr=False)
+    hulls: tuple[HullBinding, ...] = field(default=(), repr=False)
 
     def binding(self, kind: str, name: str, attr: str) -> FieldBinding:
         """The binding of one model field of this parameter (KeyError if it has none)."""
@@ -155,6 +163,11 @@ class EvolutionSpace:
                     if key in seen:
                         raise ValueError(f"{b.describe()}[{i}] is bound by both {seen[key]} and {p.name}")
                     seen[key] = p.name
+            for h in p.hulls:
+                key = ("hull", h.geom, "", 0)
+                if key in seen:
+                    raise ValueError(f"hull {h.geom} is bound by both {seen[key]} and {p.name}")
+                seen[key] = p.name
 
     # -- the public description -----------------------------------------------------------
     @property
@@ -182,8 +195,7 @@ class EvolutionSpace:
         """The evolution as data: one dict per parameter (what the explorer and docs show)."""
         return [dict(index=i + 1, name=p.name, group=p.group, description=p.description,
                      quantity=p.quantity, theta_source=p.theta_source, theta_target=p.theta_target,
-                     fields=[b.describe() for b in p.bindings]
-                     + [f"{s.model_field}({s.name}) on at α ≥ {s.threshold}" for s in p.switches])
+                     fields=[b.describe() for b in p.bindings] + [h.describe() for h in p.hulls])
                 for i, p in enumerate(self.parameters)]
 
     def format_table(self) -> str:
@@ -218,7 +230,11 @@ class EvolutionSpace:
         return arr
 
     def apply_to_spec(self, spec: mujoco.MjSpec, alpha: np.ndarray) -> None:
-        """Write θ(α) into an MjSpec (the from-scratch path)."""
+        """Write θ(α) into an MjSpec (the from-scratch path).
+
+        Collision hulls stay at true size in the spec: compile, then :class:`HullScaler`
+        (what :func:`herd_core.assembly.model.compile_model` does), or
+        :meth:`scale_hulls_in_spec` for a standalone file."""
         alpha = self.validate(alpha)
         for a, p in zip(alpha, self.parameters, strict=True):
             for b in p.bindings:
@@ -233,8 +249,6 @@ class EvolutionSpace:
                 if b.attr == "quat":
                     current /= np.linalg.norm(current)
                 setattr(element, b.attr, current if current.size > 1 else float(current[0]))
-            for sw in p.switches:
-                setattr(getattr(spec, sw.kind)(sw.name), sw.attr, sw.value(a))
 
 
 class InPlaceEvolver:
@@ -274,13 +288,7 @@ class InPlaceEvolver:
             self._writes.append((name, log, np.array(f), np.array(p), src, tgt - src))
         quat_rows = {int(f) // 4 for name, _, fl, *_ in self._writes if name == "body_quat" for f in fl}
         self._quat_rows = np.array(sorted(quat_rows), dtype=int)
-        self._switches = []
-        for p_idx, p in enumerate(space.parameters):
-            for sw in p.switches:
-                eid = mujoco.mj_name2id(model, _KINDS[sw.kind][1], sw.name)
-                if eid < 0:
-                    raise KeyError(f"model has no {sw.kind} {sw.name!r} switched by {p.name}")
-                self._switches.append((getattr(model, sw.model_field), eid, p_idx, sw))
+        self._hulls = HullScaler(space, model)
 
     def field_values(self, field: str, alpha, base: np.ndarray) -> np.ndarray:
         """``base`` (a copy of one model field) with every entry the evolution binds set to its
@@ -306,9 +314,45 @@ class InPlaceEvolver:
         for name, log, flat, params, src, span in self._writes:
             value = src + alpha[params] * span
             getattr(m, name).reshape(-1)[flat] = self._signs[name] * np.exp(value) if log else value
-        for arr, eid, p_idx, sw in self._switches:
-            arr[eid] = sw.value(alpha[p_idx])
+        self._hulls.apply(alpha)
         if self._quat_rows.size:
             q = m.body_quat[self._quat_rows]
             m.body_quat[self._quat_rows] = q / np.linalg.norm(q, axis=1, keepdims=True)
 
+
+
+class HullScaler:
+    """Writes every :class:`HullBinding` of a space at α into one compiled model.
+
+    Both paths use it: :class:`InPlaceEvolver` and the from-scratch compile, whose spec keeps
+    the hulls at true size, so that the two agree bit for bit in these fields too."""
+
+    def __init__(self, space: EvolutionSpace, model: mujoco.MjModel):
+        self.model = model
+        self._items = []
+        users = np.bincount(np.asarray(model.geom_dataid)[np.asarray(model.geom_type)
+                                                          == mujoco.mjtGeom.mjGEOM_MESH],
+                            minlength=model.nmesh)
+        for p_idx, p in enumerate(space.parameters):
+            for h in p.hulls:
+                g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, h.geom)
+                if g < 0:
+                    raise KeyError(f"model has no geom {h.geom!r} scaled by {p.name}")
+                mesh = int(model.geom_dataid[g])
+                if model.mesh(mesh).name != h.mesh or users[mesh] != 1:
+                    raise ValueError(f"hull {h.geom}: its mesh must be {h.mesh!r} and used by "
+                                     f"this geom alone (it is {model.mesh(mesh).name!r}, "
+                                     f"{users[mesh]} users)")
+                va, vn = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+                if h.vert.shape != (vn, 3):
+                    raise ValueError(f"hull {h.geom}: the binding's mesh does not match the model's")
+                self._items.append((p_idx, h, g, slice(va, va + vn)))
+
+    def apply(self, alpha: np.ndarray) -> None:
+        m = self.model
+        for p_idx, h, g, verts in self._items:
+            s = h.scale(float(alpha[p_idx]))
+            m.mesh_vert[verts] = h.vert * s     # float64 product, stored as MuJoCo's float32
+            m.geom_aabb[g] = h.aabb * s
+            m.geom_rbound[g] = h.rbound * s
+            m.geom_size[g] = h.size * s

@@ -132,6 +132,23 @@ def test_mesh_morph_scales_meshes_with_their_collision_geometry() -> None:
     assert rigid_mesh_geoms(model, space, morph.scaled_geoms) == {arm}
 
 
+def test_mesh_morph_scales_jaco_visuals_with_their_hull() -> None:
+    """Jaco's gripper parts collide through mesh hulls that the evolution scales: their
+    visual meshes follow the same factor (not the cube root of the mass ratio)."""
+    from herd_core import make_env
+
+    env = make_env("door", "jaco")
+    morph = MeshMorph(env.model, env.space)
+    visual = env.model.geom("gripper0_index_proximal_visual").id
+    assert visual in morph.scaled_geoms
+    hull = next(h for p in env.space.parameters for h in p.hulls
+                if h.geom == "gripper0_index_proximal_collision")
+    for a in (0.0, 0.5, 1.0):
+        env.set_alpha(np.full(env.space.dim, a))
+        s = morph.scale(env.model)[visual]
+        np.testing.assert_allclose(s, hull.scale(a), rtol=1e-9)
+
+
 def test_summary_and_step_angle() -> None:
     space = _morph_space()
     s = summarize(space, np.array([0.2, 0.0, 0.9]), top=2)

@@ -201,14 +201,70 @@ def _robot_self_contacts(env) -> list[str]:
 
 
 @pytest.mark.parametrize("robot", herd_core.ROBOTS)
-@pytest.mark.parametrize("a", [0.0, 1.0])
+@pytest.mark.parametrize("a", [0.0, 0.3, 0.5, 0.7, 1.0])
 def test_robot_parts_do_not_touch_each_other_at_reset(robot, a):
     """robosuite's model never lets its fingers, gripper, flange or base links collide (parent
-    filter); on the hand they are no longer parent and child, so the assembly must say so."""
+    filter); on the hand they are no longer parent and child, so the assembly must say so.
+    Half-way, the gripper's parts must not run into each other either: Jaco's fingers once
+    crossed paths at 0.5·1 (matched to the hand by name), and its mesh hulls once switched on
+    at true size on half-size parts (36 contacts at 0.5·1)."""
     env = herd_core.make_env("door", robot, alpha=a)
     env.reset(seed=0)
     mujoco.mj_forward(env.model, env.data)
     assert _robot_self_contacts(env) == []
+    for _ in range(20):
+        env.step(np.zeros(env.action_space.shape))
+    assert _robot_self_contacts(env) == []
+
+
+def test_jaco_hulls_grow_with_their_part_and_its_fingers_stay_in_sync():
+    """A growing part's collision mesh is scaled with the part (radius, box, vertices), in the
+    simulation, the from-scratch compile and the exported file alike; the three synchronised
+    finger servos then close alike at every stage (they once read 0.77/0.74/1.22 at 0.5·1)."""
+    space = herd_core.evolution_space("jaco")
+    hulls = [(p.name, h) for p in space.parameters for h in p.hulls]
+    assert {h.geom for _, h in hulls} >= {"gripper0_hand_collision",
+                                          "gripper0_index_proximal_collision"}
+    env = herd_core.make_env("door", "jaco")
+    rng = np.random.default_rng(2)
+    alpha = rng.uniform(0.0, 1.0, space.dim)
+    env.set_alpha(alpha)
+    m = env.model
+    fresh = herd_core.compile_model("door", "jaco", alpha)
+    for name, h in hulls:
+        s = h.scale(alpha[space.names.index(name)])
+        g = m.geom(h.geom).id
+        mesh = int(m.geom_dataid[g])
+        assert np.sum(m.geom_dataid == mesh) == 1            # a mesh of its own
+        verts = m.mesh_vert[m.mesh_vertadr[mesh]:m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
+        assert np.allclose(verts, s * h.vert, rtol=1e-6, atol=1e-9)
+        assert m.geom_rbound[g] == pytest.approx(s * h.rbound, rel=1e-12)
+        assert np.allclose(m.geom_aabb[g], s * h.aabb, rtol=1e-12, atol=0)
+        assert np.array_equal(m.mesh_vert, fresh.mesh_vert) and m.geom_rbound[g] == fresh.geom_rbound[g]
+        assert m.geom_contype[g] != 0                        # collides at every α
+    for a in (0.3, 0.5, 0.7, 1.0):
+        env.reset(seed=0)
+        env.set_alpha(np.full(space.dim, a))
+        env.reset(seed=0)
+        for _ in range(20):
+            env.step(np.zeros(env.action_space.shape))
+        q = [env.data.qpos[m.jnt_qposadr[m.joint(f"gripper0_joint_{f}").id]]
+             for f in ("thumb", "index", "pinky")]
+        assert np.ptp(q) < 1e-3, (a, q)
+
+
+def test_exported_jaco_carries_its_scaled_hulls(tmp_path):
+    space = herd_core.evolution_space("jaco")
+    alpha = np.full(space.dim, 0.5)
+    path = herd_core.export_mjcf("door", "jaco", alpha, tmp_path / "door_jaco_half.xml")
+    exported = mujoco.MjModel.from_xml_path(str(path))
+    reference = herd_core.compile_model("door", "jaco", alpha)
+    for h in (h for p in space.parameters for h in p.hulls):
+        a, b = exported.geom(h.geom).id, reference.geom(h.geom).id
+        # the compiler re-centres and rounds the scaled vertices itself: equal to ~1e-6
+        assert exported.geom_rbound[a] == pytest.approx(reference.geom_rbound[b], rel=1e-5)
+        assert np.allclose(exported.geom_aabb[a], reference.geom_aabb[b], atol=1e-6)
+        assert np.allclose(exported.geom_pos[a], reference.geom_pos[b], atol=1e-6)
 
 
 def test_a_robot_and_its_neighbour_1e_7_away_move_alike():

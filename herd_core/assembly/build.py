@@ -38,10 +38,14 @@ ROBOTS = ("sawyer", "jaco")
 ROBOT_BASE = "herd_robot_base"   # the static body that carries the robot arm
 SOURCE_ROBOT = "adroit"   # the hand alone in gym's scene (herd_core.assembly.source), D = 0
 
-# Hand finger → the robosuite gripper finger that replaces it (the rest shrink away).
+# Hand finger → the robosuite gripper finger that replaces it (the rest shrink away), matched
+# by where they sit: mounted on the hand, robosuite's Jaco "pinky" lies on the side of the
+# ADROIT first finger and its "index" on the ring finger's side. Matched by name instead, the
+# two knuckles would pass through each other half-way (0.3 mm apart at 0.5·1), with the two
+# fingers' hulls 12 mm deep in each other; matched by place, they stay 44 mm apart throughout.
 FINGER_MAP = {
     "sawyer": {"th": "l_finger", "ff": "r_finger"},
-    "jaco": {"th": "thumb_proximal", "ff": "index_proximal", "rf": "pinky_proximal"},
+    "jaco": {"th": "thumb_proximal", "ff": "pinky_proximal", "rf": "index_proximal"},
 }
 KNUCKLE = {"th": "thbase", "ff": "ffknuckle", "mf": "mfknuckle", "rf": "rfknuckle",
            "lf": "lfmetacarpal"}
@@ -261,12 +265,17 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
                                   finger_src.body(fb))
         part_bodies[f] = tuple(_subtree(scene.body(fb)))
 
-    # Name the gripper's anonymous (visual) geoms, so the evolution and the viewer can address them.
+    # Name the gripper's anonymous (visual) geoms, so the evolution and the viewer can address
+    # them, and give each collision mesh a mesh of its own: the evolution scales a growing
+    # part's hull in the compiled model's vertex array, and robosuite shares one finger mesh
+    # between fingers that grow with different parameters (and with the visual geoms).
     for bodies in part_bodies.values():
         for body in bodies:
             for k, geom in enumerate(scene.body(body).geoms):
                 if not geom.name:
                     geom.name = f"{body}_geom{k}"
+                if geom.type == mujoco.mjtGeom.mjGEOM_MESH and (geom.contype or geom.conaffinity):
+                    geom.meshname = _own_mesh(scene, geom.meshname, f"{geom.name}_hull").name
 
     eef = (np.asarray(g_info.eef_pos, float), _mat(g_info.eef_quat))
     grasp_site_in_palm = _mul(gripper_in_palm, eef)[0]
@@ -317,6 +326,22 @@ def _build(task_name: str, robot: str) -> tuple[mujoco.MjSpec, dict]:
         hand_bodies=hand_bodies,
     )
     return scene, meta
+
+
+_MESH_ATTRS = ("file", "content_type", "refpos", "refquat", "scale", "inertia", "smoothnormal",
+               "maxhullvert", "uservert", "usernormal", "usertexcoord", "userface",
+               "userfacenormal", "userfacetexcoord")
+
+
+def _own_mesh(scene: mujoco.MjSpec, name: str, copy_name: str):
+    """A copy of mesh asset ``name`` under ``copy_name`` (same file, scale and frame)."""
+    src = scene.mesh(name)
+    if src is None:
+        raise AssertionError(f"gripper mesh {name!r} not found in the assembly")
+    dst = scene.add_mesh(name=copy_name)
+    for attr in _MESH_ATTRS:
+        setattr(dst, attr, getattr(src, attr))
+    return dst
 
 
 def _polish_home(scene: mujoco.MjSpec, joints, h_pose, q0: np.ndarray) -> np.ndarray:

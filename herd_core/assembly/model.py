@@ -1,6 +1,7 @@
 """Compiled evolvable models: one compile per (task, robot), α applied in place afterwards.
 
-:func:`compile_model` is the from-scratch reference (α written into the MjSpec, then compiled);
+:func:`compile_model` is the from-scratch reference (α written into the MjSpec, then compiled,
+then the collision hulls scaled, which a spec cannot do without re-centring them);
 :class:`EvolvableModel` is what simulation uses (α written into the compiled model). Both end
 with :func:`settle`, so they agree to the bit (``tests/test_evolution.py``).
 """
@@ -18,7 +19,7 @@ import numpy as np
 from herd_core.assembly.build import SOURCE_ROBOT, build_assembly, check_robot
 from herd_core.assembly.parameters import build_space
 from herd_core.assembly.targets import compile_quietly
-from herd_core.evolution import EvolutionSpace, InPlaceEvolver
+from herd_core.evolution import EvolutionSpace, HullScaler, InPlaceEvolver
 from herd_core.tasks import make_task
 
 
@@ -64,18 +65,40 @@ def compile_model(task: str, robot: str, alpha=None) -> mujoco.MjModel:
     """Compile the robot F(α) of (task, robot) from scratch, α baked into the spec."""
     asm = build_assembly(task, robot)
     space = _space(task, robot)
-    space.apply_to_spec(asm.spec, space.validate(alpha))
+    alpha = space.validate(alpha)
+    space.apply_to_spec(asm.spec, alpha)
     model = compile_quietly(asm.spec)
+    HullScaler(space, model).apply(alpha)
     settle(model)
     return model
+
+
+def _scale_hulls_in_spec(spec: mujoco.MjSpec, space: EvolutionSpace, alpha: np.ndarray) -> None:
+    """Scale the collision hulls through their mesh assets, for a file that stands alone.
+
+    The compiler centres a mesh geom on its mesh, by an offset that scales with the mesh; the
+    geom position written by apply_to_spec assumed the true-size offset (``spec_offset``).
+    Equal to the in-place hulls up to the compiler's float32 rounding of the vertices."""
+    for a, p in zip(alpha, space.parameters, strict=True):
+        for h in p.hulls:
+            s = h.scale(float(a))
+            mesh = spec.mesh(h.mesh)
+            mesh.scale = np.asarray(mesh.scale, dtype=np.float64) * s
+            geom = spec.geom(h.geom)
+            for b in p.bindings:
+                if (b.kind, b.name, b.attr) == ("geom", h.geom, "pos") and b.spec_offset:
+                    geom.pos = np.asarray(geom.pos, dtype=np.float64) \
+                        + (s - 1.0) * np.asarray(b.spec_offset)
 
 
 def export_mjcf(task: str, robot: str, alpha, path: str | Path) -> Path:
     """Write F(α) as a standalone MJCF file (meshes referenced by absolute path)."""
     asm = build_assembly(task, robot)
     space = _space(task, robot)
-    space.apply_to_spec(asm.spec, space.validate(alpha))
+    alpha = space.validate(alpha)
+    space.apply_to_spec(asm.spec, alpha)
     spec = asm.spec
+    _scale_hulls_in_spec(spec, space, alpha)
     compile_quietly(spec)  # validates before writing
     # Make every asset path absolute so the file stands alone.
     base = Path(spec.modelfiledir)

@@ -40,9 +40,7 @@ import numpy as np
 
 from herd_core.assembly.build import ROBOT_BASE
 from herd_core.assembly.targets import compile_quietly
-from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding, SwitchBinding
-
-MESH_COLLISION_THRESHOLD = 0.5  # a part's mesh hulls collide once it has grown half-way
+from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding, HullBinding
 
 EPS = 1e-3           # what "zero" means for a scale: 45 mm → 0.045 mm, well under 1 mm
 MASS_EPS = 1e-4      # "negligible mass" ratio; zero mass would make locked dofs singular
@@ -137,6 +135,18 @@ class _Reader:
         return FieldBinding("geom", geom, "pos", (0, 1, 2), tuple(src), tuple(tgt),
                             spec_offset=tuple(-centre))
 
+    def hull(self, geom: str, factor: float) -> HullBinding:
+        """A collision mesh that grows from ``factor`` to its true size (the spec's)."""
+        m = self.model
+        g = m.geom(geom)
+        mesh = int(m.geom_dataid[g.id])
+        va, vn = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
+        return HullBinding(geom, m.mesh(mesh).name, factor, 1.0,
+                           vert=np.array(m.mesh_vert[va:va + vn], dtype=np.float64),
+                           aabb=np.array(m.geom_aabb[g.id], dtype=np.float64),
+                           rbound=float(m.geom_rbound[g.id]),
+                           size=np.array(m.geom_size[g.id], dtype=np.float64))
+
     def get(self, kind: str, name: str, attr: str) -> np.ndarray:
         element = getattr(self.spec, kind)(name)
         if element is None:
@@ -198,9 +208,9 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
     kept = asm.gripper.finger_map            # hand finger → gripper finger subtree root
     params: dict[str, EvolutionParameter] = {}
 
-    def add(name, description, quantity, ts, tt, bindings, switches=()):
+    def add(name, description, quantity, ts, tt, bindings, hulls=()):
         params[name] = EvolutionParameter(name, parameter_group(name), description, quantity,
-                                          float(ts), float(tt), tuple(bindings), tuple(switches))
+                                          float(ts), float(tt), tuple(bindings), tuple(hulls))
 
     # -- segment lengths ------------------------------------------------------------------
     for f in FINGERS:
@@ -373,13 +383,11 @@ def _finger_joints(f: str) -> tuple[str, ...]:
 
 
 def _grow_gripper_part(r: _Reader, bodies: Iterable[str]
-                       ) -> tuple[list[FieldBinding], list[SwitchBinding]]:
-    """Grow a gripper part from ε to robosuite's: collision primitive sizes, masses, inertias.
-
-    Mesh collision hulls cannot be resized in place; they switch on at
-    MESH_COLLISION_THRESHOLD (their collision flags are off below it).
-    """
-    out, switches = [], []
+                       ) -> tuple[list[FieldBinding], list[HullBinding]]:
+    """Grow a gripper part from ε to robosuite's: collision primitive sizes, collision mesh
+    hulls (scaled with the part's offsets, so the part grows as one rigid shape about its
+    root), masses, inertias."""
+    out, hulls = [], []
     bodies = tuple(bodies)
     for k, body in enumerate(bodies):
         if r.model.body(body).mass[0] == 0 and not r.body_geoms(body):
@@ -403,13 +411,11 @@ def _grow_gripper_part(r: _Reader, bodies: Iterable[str]
             if _is_visual(r, geom):
                 continue
             if g.type == mujoco.mjtGeom.mjGEOM_MESH:
-                switches.append(SwitchBinding("geom", geom, "contype", MESH_COLLISION_THRESHOLD, 0, g.contype))
-                switches.append(SwitchBinding("geom", geom, "conaffinity", MESH_COLLISION_THRESHOLD, 0,
-                                              g.conaffinity))
+                hulls.append(r.hull(geom, EPS))
                 continue
             size = r.get("geom", geom, "size")
             n = {mujoco.mjtGeom.mjGEOM_SPHERE: 1, mujoco.mjtGeom.mjGEOM_CAPSULE: 2,
                  mujoco.mjtGeom.mjGEOM_CYLINDER: 2}.get(g.type, 3)
             out.append(FieldBinding("geom", geom, "size", tuple(range(n)),
                                     tuple(size[:n] * EPS), tuple(size[:n])))
-    return out, switches
+    return out, hulls
