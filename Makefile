@@ -1,7 +1,7 @@
 .PHONY: check test bench
 
 check:
-	ruff check herd_core app tests bench run_viewer.py
+	ruff check herd_core app tests bench reference_runs run_viewer.py
 	pyright
 
 test:

@@ -339,7 +339,7 @@ class Sampler:
 
     def _start_ray(self) -> None:
         try:
-            import ray
+            import ray  # pyright: ignore[reportMissingImports]  (the optional "ray" extra)
         except ImportError as e:
             raise ImportError("backend='ray' needs Ray: pip install ray") from e
         if not ray.is_initialized():
@@ -359,7 +359,7 @@ class Sampler:
         self._closed = True
         self._finalizer()
         if self._actors:
-            import ray
+            import ray  # pyright: ignore[reportMissingImports]  (the optional "ray" extra)
 
             for a in self._actors:
                 ray.kill(a)
@@ -512,7 +512,7 @@ class Sampler:
         return results
 
     def _run_ray(self, subs: list[_Request]) -> list[list[Trajectory]]:
-        import ray
+        import ray  # pyright: ignore[reportMissingImports]  (the optional "ray" extra)
 
         refs = [a.run.remote(sub) for a, sub in zip(self._actors, subs, strict=False)]
         try:

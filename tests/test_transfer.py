@@ -485,3 +485,56 @@ def test_status_into_a_closed_pipe_stops_quietly(tmp_path):
                           env=dict(os.environ, PYTHONPATH=str(REPO)))
     os.close(write)
     assert proc.returncode == 1 and proc.stderr == ""
+
+
+def _snapshot_module():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "reference_runs" / "snapshot.py"
+    spec = importlib.util.spec_from_file_location("reference_runs_snapshot", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_snapshot_keeps_a_resumable_run_without_the_third_party_expert(tmp_path, dapg_expert,
+                                                                     capsys):
+    from herd_core.runs import atomic_save_policy
+    from herd_core.transfer import load_policy
+
+    snapshot = _snapshot_module()
+    out = tmp_path / "run"
+    base = ["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
+            "--expert", str(dapg_expert), "--out", str(out), "--workers", "0", "--horizon", "10",
+            "--batch-episodes", "2", "--eval-episodes", "1", "--no-progress"]
+    assert cli_main(base + ["--max-iters", "2"]) == 0
+    capsys.readouterr()
+    # Phase policies as a long run has them (this tiny one finishes no phase): one trained,
+    # one accepted by a DEPS check before any training, i.e. the expert itself.
+    trained = load_policy(next((out / "checkpoint").glob("policy-*.npz")))
+    atomic_save_policy(out / "phases" / "0098.npz", trained)
+    atomic_save_policy(out / "phases" / "0099.npz", load_policy(dapg_expert))
+    phases = [out / "phases" / "0098.npz"]
+    into = tmp_path / "kept"
+    into.mkdir()
+    with RunDir(out).lock(), pytest.raises(SystemExit, match="still writing"):
+        snapshot.main([str(out), "--expert", str(dapg_expert), "--into", str(into)])
+    assert snapshot.main([str(out), "--expert", str(dapg_expert), "--into", str(into)]) == 0
+    assert "1 left out" in capsys.readouterr().out
+    copy = into / "run"
+    assert not (copy / ".lock").exists() and not (copy / "phases" / "0099.npz").exists()
+    assert sorted(p.name for p in (copy / "phases").glob("*.npz")) == [p.name for p in phases]
+    assert (copy / "metrics.jsonl").read_bytes() == (out / "metrics.jsonl").read_bytes()
+    # the copy resumes, and goes on exactly as the original does
+    for run_dir in (out, copy):
+        assert cli_main(["transfer", "--out", str(run_dir), "--resume", "--workers", "0",
+                         "--max-iters", "3", "--no-progress"]) == 0
+    capsys.readouterr()
+    def untimed(run_dir):
+        return [{k: v for k, v in r.items() if not k.endswith("_time")}
+                for r in RunDir(run_dir).metrics()]
+
+    assert len(untimed(copy)) == 3 and untimed(copy) == untimed(out)
+    with pytest.raises(SystemExit, match="not a run folder"):
+        snapshot.main([str(tmp_path / "none"), "--into", str(into)])

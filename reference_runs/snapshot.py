@@ -1,0 +1,86 @@
+"""Copy a stopped transfer run into this folder so that it outlives the machine it ran on.
+
+    python reference_runs/snapshot.py RUN [--expert PATH] [--into DIR]
+
+The copy is a normal run folder (``herd status``, ``herd compare``, ``herd transfer --resume``
+and the explorer's ``--run`` all read it), minus the ``.lock`` file and minus every
+``phases/NNNN.npz`` that is bit-identical to the source expert: those phases were accepted
+without training, their policy *is* the third-party DAPG expert, and third-party files are
+never part of this repository (the explorer shows "no policy written" for them; replay them
+with ``--policy`` on the DAPG pickle). Everything else in a run is herd's own output.
+
+It refuses a run that a transfer is still writing (its metrics would run past the commit
+point), and a run whose resumable checkpoint is still the expert itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from herd_core.assets import dapg_policy_path
+from herd_core.policy import GaussianMLPPolicy
+from herd_core.runs import lock_holder, read_json
+from herd_core.transfer import load_policy
+
+HERE = Path(__file__).resolve().parent
+
+
+def same_policy(a: GaussianMLPPolicy, b: GaussianMLPPolicy) -> bool:
+    return (len(a.weights) == len(b.weights)
+            and all(np.array_equal(x, y) for x, y in zip(a.weights, b.weights, strict=True))
+            and all(np.array_equal(x, y) for x, y in zip(a.biases, b.biases, strict=True))
+            and np.array_equal(a.log_std, b.log_std))
+
+
+def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int]:
+    """Copy ``run`` to ``dest`` (replacing it); returns (phase policies kept, left out)."""
+    if not (run / "config.json").is_file():
+        raise SystemExit(f"{run}: not a run folder (no config.json)")
+    pid = lock_holder(run)
+    if pid is not None:
+        raise SystemExit(f"{run}: a transfer (pid {pid}) is still writing it; stop it first")
+    state = read_json(run / "checkpoint" / "state.json")
+    if same_policy(GaussianMLPPolicy.load(run / "checkpoint" / state["policy"]), expert):
+        raise SystemExit(f"{run}: its checkpoint is still the untrained expert; nothing of "
+                         "herd's own to keep")
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(run, tmp, ignore=shutil.ignore_patterns(".lock", "*.tmp*"))
+    kept = dropped = 0
+    for f in sorted((tmp / "phases").glob("*.npz")):
+        if same_policy(GaussianMLPPolicy.load(f), expert):
+            f.unlink()
+            dropped += 1
+        else:
+            kept += 1
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+    return kept, dropped
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="copy a stopped transfer run into reference_runs/")
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--expert", type=Path, default=None,
+                    help="the run's source policy (default: the DAPG pickle of its task)")
+    ap.add_argument("--into", type=Path, default=HERE, help="where the copy goes (default: here)")
+    args = ap.parse_args(argv)
+    if not (args.run / "config.json").is_file():
+        raise SystemExit(f"{args.run}: not a run folder (no config.json)")
+    task = read_json(args.run / "config.json")["task"]
+    path = args.expert or dapg_policy_path(task)
+    if path is None:
+        raise SystemExit(f"no DAPG policy for task {task!r} found; pass --expert")
+    dest = args.into / args.run.resolve().name
+    kept, dropped = snapshot(args.run, dest, load_policy(path))
+    print(f"{dest}: {kept} phase policies kept, {dropped} left out (identical to the expert)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
