@@ -22,9 +22,11 @@ Methods
   entries all reached 1) the check is skipped and a Jacobian is computed: without this the
   loop "while α ≠ 1" would accept the same non-move forever.
 
-``revolver`` — REvolveR: α = a·1, a ← min(a + ξ, 1) (``revolver_step="scalar"``, REvolveR's
-scalar step, ‖Δα‖₂ = ξ√D) or steps of ‖Δα‖₂ = ξ straight towards 1 (``"l2"``: DEPS with
-λ → ∞). Every phase trains on β-sampled robots between α and the next α until the evaluation
+``revolver`` — REvolveR: α = a·1, moved by steps of ‖Δα‖₂ = ξ straight towards 1
+(``revolver_step="l2"``, the default: the paper's "λ → +∞ reduces to vanilla REvolveR", with
+"the same evolution progression step size ξ" as DEPS, appendix C; a ← a + ξ/√D) or by
+a ← min(a + ξ, 1) (``"scalar"``: ξ on REvolveR's own scalar, ‖Δα‖₂ = ξ√D, 6.3 times DEPS's
+step on the Sawyer). Every phase trains on β-sampled robots between α and the next α until the evaluation
 on the next α reaches q; there is no check step (a phase accepted with no training at all lets
 the policy drift, prior-implementations.md §7.3).
 
@@ -122,7 +124,7 @@ class TransferConfig(JsonConfig):
     jacobian_deterministic: bool = True  # mean actions in Jacobian rollouts (less noise in ρ)
     jacobian_common_seeds: bool = True   # the same scenes for all n+1 robots (common random numbers)
     jacobian_fit_offset: bool = False    # deps.estimate_jacobian(fit_offset=...)
-    revolver_step: str = "scalar"    # "scalar": a += ξ on α = a·1; "l2": ‖Δα‖₂ = ξ
+    revolver_step: str = "l2"        # "l2": ‖Δα‖₂ = ξ along 1 (λ → ∞); "scalar": a += ξ
     # -- policy optimisation (table 5) --
     batch_episodes: int = 12         # trajectories per NPG iteration
     horizon: int = HORIZON           # steps per episode; only tests shorten it

@@ -229,14 +229,22 @@ def test_status_of_a_new_run_and_of_other_folders(tmp_path, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_revolver_steps_uniformly(npz_expert):
+def test_revolver_steps_uniformly(npz_expert, tmp_path):
     fake = FakeSampler()
-    res = run(_fake_cfg(npz_expert, method="revolver", xi=0.25, max_iters=300), None,
-              sampler_factory=lambda c: fake)
+    res = run(_fake_cfg(npz_expert, method="revolver", revolver_step="scalar", xi=0.25,
+                        max_iters=300), None, sampler_factory=lambda c: fake)
     assert res.status == "done"
     assert res.phases == 4 + 1  # a = 0.25, 0.5, 0.75, 1, then the final phase at 1
     assert res.train_iters >= 4
     assert (res.sim_episodes, res.env_steps) == (fake.episodes, fake.env_steps)
+    # the default: steps of ‖Δα‖ = ξ along the diagonal, the last one landing on 1
+    assert TransferConfig.__dataclass_fields__["revolver_step"].default == "l2"
+    res = run(_fake_cfg(npz_expert, method="revolver", xi=0.45, max_iters=600), tmp_path / "l2",
+              sampler_factory=lambda c: FakeSampler())
+    assert res.status == "done" and res.phases == 15 + 1   # ‖1‖ = √40 = 6.32 = 14.05 ξ
+    ends = [np.asarray(p["alpha_end"]) for p in RunDir(tmp_path / "l2").phases()[:15]]
+    assert np.allclose([e[0] for e in ends], [*(0.45 * np.arange(1, 15) / np.sqrt(D)), 1.0])
+    assert all(np.ptp(e) == 0 for e in ends)
 
 
 def test_scratch_trains_on_the_target(tmp_path):
