@@ -375,7 +375,9 @@ class Explorer:
             self.set_all(run.phase_alpha(i))
             policy = run.phase_policy(i)
             if policy is not None and self.phase_policy_box.value:
-                self._load_policy(policy, label=f"{run.path.name} phase {i}")
+                untrained = run.phase_untrained(i)
+                self._load_policy(policy, label=f"{run.path.name} phase {i}"
+                                  + (" (the untrained expert)" if untrained else ""))
 
     # -- DEPS ---------------------------------------------------------------------------------
     def _deps_settings(self) -> DepsSettings:

@@ -37,11 +37,29 @@ class RunView:
         j = self.phases[i].get("J")
         return None if j is None else np.asarray(j, dtype=np.float64)
 
+    def phase_untrained(self, i: int) -> bool:
+        """No NPG iteration ran up to the end of phase ``i``: its policy is the source's."""
+        return all(int(p.get("train_iters_used") or 0) == 0 for p in self.phases[:i + 1])
+
     def phase_policy(self, i: int) -> Path | None:
-        """The policy that finished phase ``i`` (``phases/NNNN.npz``), if it was written."""
+        """The policy that finished phase ``i``: ``phases/NNNN.npz`` if it was written, else,
+        for a phase before any training, the run's expert file if it is on this machine (a
+        run kept in ``reference_runs/`` leaves those files out: they are the third-party
+        expert itself)."""
         index = int(self.phases[i].get("phase", i))
         p = self.path / "phases" / f"{index:04d}.npz"
-        return p if p.is_file() else None
+        if p.is_file():
+            return p
+        expert = self.config.get("expert")
+        if not expert or not self.phase_untrained(i):
+            return None
+        if Path(expert).is_file():
+            return Path(expert)
+        # the run began on another machine: the same DAPG file in this one's data folder
+        from herd_core.assets import dapg_policy_path
+
+        local = dapg_policy_path(str(self.config.get("task", "")))
+        return local if local is not None and local.name == Path(expert).name else None
 
     # -- curves --------------------------------------------------------------------------------
     def alpha_path(self, groups: dict[str, tuple[str, ...]], names: tuple[str, ...]

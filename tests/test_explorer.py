@@ -643,3 +643,31 @@ def test_record_writes_a_retargeted_demonstration(tmp_path: Path) -> None:
     assert rec.duration == pytest.approx(3 * 2 / 30.0)
     with pytest.raises(ValueError, match="needs a retargeted"):
         record("door", "sawyer", tmp_path, kind="demo")
+
+
+def test_a_phase_before_any_training_replays_the_runs_expert(tmp_path: Path) -> None:
+    """reference_runs/ leaves out the phase files that are the third-party expert itself: such
+    a phase replays the run's expert file; a trained phase without its file replays nothing."""
+    from app.runview import load_run
+    from herd_core.runs import RunDir, atomic_save_policy
+
+    expert = tmp_path / "expert.npz"
+    atomic_save_policy(expert, GaussianMLPPolicy.random(39, 28, seed=0))
+    path = tmp_path / "run"
+    RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": 2,
+                         "expert": str(expert)})
+    run = RunDir(path)
+    for phase, iters in enumerate((0, 0, 3, 0)):     # phases 0, 1 pass the check untrained
+        run.write_phase(phase, {"phase": phase, "status": "done", "alpha_end": [0.1, 0.1],
+                                "train_iters_used": iters},
+                        policy=GaussianMLPPolicy.random(39, 28, seed=phase))
+    for phase in (1, 3):
+        (path / "phases" / f"{phase:04d}.npz").unlink()
+    view = load_run(path)
+    assert [view.phase_untrained(i) for i in range(4)] == [True, True, False, False]
+    assert view.phase_policy(0) == path / "phases" / "0000.npz"
+    assert view.phase_policy(1) == expert
+    assert view.phase_policy(2) == path / "phases" / "0002.npz"
+    assert view.phase_policy(3) is None
+    expert.unlink()
+    assert load_run(path).phase_policy(1) is None
