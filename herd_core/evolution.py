@@ -13,6 +13,10 @@ Two ways to realise a robot, which must agree bit for bit (tested):
   when the robot changes (≈0.2 ms);
 * :meth:`EvolutionSpace.apply_to_spec` writes them into an ``MjSpec`` before compiling: the
   from-scratch reference, and the way to export an intermediate robot as MJCF.
+
+A growing collision mesh is the one thing a spec cannot express without the compiler
+re-centring it: its :class:`HullBinding` is written into the compiled model by
+:class:`HullScaler`, in both paths.
 """
 
 from __future__ import annotations
@@ -233,8 +237,8 @@ class EvolutionSpace:
         """Write θ(α) into an MjSpec (the from-scratch path).
 
         Collision hulls stay at true size in the spec: compile, then :class:`HullScaler`
-        (what :func:`herd_core.assembly.model.compile_model` does), or
-        :meth:`scale_hulls_in_spec` for a standalone file."""
+        (what :func:`herd_core.assembly.model.compile_model` does); for a standalone file,
+        :func:`herd_core.assembly.model.export_mjcf` scales them through their mesh assets."""
         alpha = self.validate(alpha)
         for a, p in zip(alpha, self.parameters, strict=True):
             for b in p.bindings:
@@ -318,7 +322,6 @@ class InPlaceEvolver:
         if self._quat_rows.size:
             q = m.body_quat[self._quat_rows]
             m.body_quat[self._quat_rows] = q / np.linalg.norm(q, axis=1, keepdims=True)
-
 
 
 class HullScaler:
