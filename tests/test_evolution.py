@@ -145,3 +145,58 @@ def test_export_writes_loadable_mjcf(tmp_path):
     reference = compile_model("door", "sawyer", alpha)
     assert model.nbody == reference.nbody and model.njnt == reference.njnt
     assert np.allclose(model.jnt_range, reference.jnt_range)
+
+
+_HULL_XML = """
+<mujoco>
+  <asset>
+    <mesh name="tet" vertex="0 0 0  0.1 0 0  0 0.1 0  0 0 0.1"/>
+    <mesh name="own" vertex="0 0 0  0.1 0 0  0 0.1 0  0 0 0.1"/>
+  </asset>
+  <worldbody>
+    <body name="part">
+      <geom name="hull" type="mesh" mesh="own"/>
+      <geom name="a" type="mesh" mesh="tet"/>
+      <geom name="b" type="mesh" mesh="tet" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _hull_space(model: mujoco.MjModel, geom: str):
+    from herd_core.evolution import EvolutionParameter, EvolutionSpace, HullBinding
+
+    g = model.geom(geom).id
+    mesh = int(model.geom_dataid[g])
+    va, vn = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+    hull = HullBinding(geom, model.mesh(mesh).name, 1e-3, 1.0,
+                       vert=np.array(model.mesh_vert[va:va + vn], dtype=np.float64),
+                       aabb=model.geom_aabb[g].copy(), rbound=float(model.geom_rbound[g]),
+                       size=model.geom_size[g].copy())
+    return EvolutionSpace("toy", [EvolutionParameter("grow", "palm", "a hull grows", "scale",
+                                                     1e-3, 1.0, bindings=(), hulls=(hull,))])
+
+
+def test_a_hull_scales_about_its_frame_and_needs_a_mesh_of_its_own():
+    from herd_core.evolution import InPlaceEvolver
+
+    model = mujoco.MjModel.from_xml_string(_HULL_XML)
+    g = model.geom("hull").id
+    mesh = int(model.geom_dataid[g])
+    va, vn = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+    full = np.array(model.mesh_vert[va:va + vn], dtype=np.float64)
+    rbound, aabb = float(model.geom_rbound[g]), model.geom_aabb[g].copy()
+    evolver = InPlaceEvolver(_hull_space(model, "hull"), model)
+    for a in (0.0, 0.5, 1.0):
+        evolver.apply(np.array([a]))
+        s = 1e-3 + a * (1.0 - 1e-3)
+        np.testing.assert_allclose(model.mesh_vert[va:va + vn], s * full, rtol=1e-6)
+        assert model.geom_rbound[g] == pytest.approx(s * rbound, rel=1e-12)
+        np.testing.assert_allclose(model.geom_aabb[g], s * aabb, rtol=1e-12)
+    tet = model.mesh("tet").id   # another mesh is left alone
+    fresh = mujoco.MjModel.from_xml_string(_HULL_XML)
+    ta, tn = model.mesh_vertadr[tet], model.mesh_vertnum[tet]
+    assert np.array_equal(model.mesh_vert[ta:ta + tn], fresh.mesh_vert[ta:ta + tn])
+    with pytest.raises(ValueError, match="used by this geom alone"):
+        InPlaceEvolver(_hull_space(model, "a"), model)   # "tet" is shared with geom b
