@@ -6,8 +6,8 @@ The copy is a normal run folder (``herd status``, ``herd compare``, ``herd trans
 and the explorer's ``--run`` all read it), minus the ``.lock`` file and minus every
 ``phases/NNNN.npz`` that is bit-identical to the source expert: those phases were accepted
 without training, their policy *is* the third-party DAPG expert, and third-party files are
-never part of this repository (the explorer shows "no policy written" for them; replay them
-with ``--policy`` on the DAPG pickle). Everything else in a run is herd's own output.
+never part of this repository (the explorer replays the run's expert file for them,
+``app.runview.RunView.phase_policy``). Everything else in a run is herd's own output.
 
 It refuses a run that a transfer is still writing (its metrics would run past the commit
 point), and a run whose resumable checkpoint is still the expert itself.
@@ -38,9 +38,8 @@ def same_policy(a: GaussianMLPPolicy, b: GaussianMLPPolicy) -> bool:
 
 
 def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int]:
-    """Copy ``run`` to ``dest`` (replacing it); returns (phase policies kept, left out)."""
-    if not (run / "config.json").is_file():
-        raise SystemExit(f"{run}: not a run folder (no config.json)")
+    """Copy the run folder ``run`` to ``dest`` (replacing it); returns (phase policies kept,
+    left out)."""
     pid = lock_holder(run)
     if pid is not None:
         raise SystemExit(f"{run}: a transfer (pid {pid}) is still writing it; stop it first")
