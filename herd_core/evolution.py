@@ -119,6 +119,20 @@ class HullBinding:
     rbound: float = field(repr=False, compare=False, default=0.0)
     size: np.ndarray = field(repr=False, compare=False, default_factory=lambda: np.zeros(3))
 
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, geom: str, source: float,
+                   target: float = 1.0) -> HullBinding:
+        """The binding of mesh geom ``geom``, its true size read off ``model`` (a model whose
+        meshes are at true size, as the assembly compiles them)."""
+        g = model.geom(geom).id
+        mesh = int(model.geom_dataid[g])
+        va, vn = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+        return cls(geom, model.mesh(mesh).name, source, target,
+                   vert=np.array(model.mesh_vert[va:va + vn], dtype=np.float64),
+                   aabb=np.array(model.geom_aabb[g], dtype=np.float64),
+                   rbound=float(model.geom_rbound[g]),
+                   size=np.array(model.geom_size[g], dtype=np.float64))
+
     def scale(self, a: float) -> float:
         return self.source + a * (self.target - self.source)
 

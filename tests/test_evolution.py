@@ -167,13 +167,7 @@ _HULL_XML = """
 def _hull_space(model: mujoco.MjModel, geom: str):
     from herd_core.evolution import EvolutionParameter, EvolutionSpace, HullBinding
 
-    g = model.geom(geom).id
-    mesh = int(model.geom_dataid[g])
-    va, vn = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-    hull = HullBinding(geom, model.mesh(mesh).name, 1e-3, 1.0,
-                       vert=np.array(model.mesh_vert[va:va + vn], dtype=np.float64),
-                       aabb=model.geom_aabb[g].copy(), rbound=float(model.geom_rbound[g]),
-                       size=model.geom_size[g].copy())
+    hull = HullBinding.from_model(model, geom, 1e-3)
     return EvolutionSpace("toy", [EvolutionParameter("grow", "palm", "a hull grows", "scale",
                                                      1e-3, 1.0, bindings=(), hulls=(hull,))])
 

@@ -137,15 +137,7 @@ class _Reader:
 
     def hull(self, geom: str, factor: float) -> HullBinding:
         """A collision mesh that grows from ``factor`` to its true size (the spec's)."""
-        m = self.model
-        g = m.geom(geom)
-        mesh = int(m.geom_dataid[g.id])
-        va, vn = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
-        return HullBinding(geom, m.mesh(mesh).name, factor, 1.0,
-                           vert=np.array(m.mesh_vert[va:va + vn], dtype=np.float64),
-                           aabb=np.array(m.geom_aabb[g.id], dtype=np.float64),
-                           rbound=float(m.geom_rbound[g.id]),
-                           size=np.array(m.geom_size[g.id], dtype=np.float64))
+        return HullBinding.from_model(self.model, geom, factor)
 
     def get(self, kind: str, name: str, attr: str) -> np.ndarray:
         element = getattr(self.spec, kind)(name)
