@@ -17,6 +17,9 @@ Two ways to realise a robot, which must agree bit for bit (tested):
 A growing collision mesh is the one thing a spec cannot express without the compiler
 re-centring it: its :class:`HullBinding` is written into the compiled model by
 :class:`HullScaler`, in both paths.
+
+One rule is not linear: the source robot's parts that the target does not have
+(:class:`TargetRemnants`) stop colliding at the target robot itself, α = 1.
 """
 
 from __future__ import annotations
@@ -141,6 +144,38 @@ class HullBinding:
 
 
 @dataclass(frozen=True)
+class TargetRemnants:
+    """Collision geoms of the source robot that the target robot does not have: they collide
+    at every α except the target, α = 1 in every component.
+
+    They shrink to ε but stay in the model, so that its topology (and every index) is fixed.
+    Their contact margin (ADROIT's 0.5 mm) does not shrink with them, so from about 0.96·1 on
+    the collapsed thumb segments, and the middle and ring fingers, come within it of each
+    other: on the Sawyer 14 contacts at 0.999·1 and at 1, pressing about 260 N on bodies of
+    0.5 g in all. They move nothing (the gripper's path over an episode differs by under
+    1 µm) but cost the target robot a quarter of its env steps per second on the Sawyer and
+    a third on Jaco (``bench/bench_target_remnants.py``), and robosuite's robot has no such
+    parts.
+    So the target robot is cut from them, and every α < 1 keeps them: no robot on the way
+    changes. (A margin that shrank with its part would change every robot on the way.)
+
+    The cut clears the geoms' contype and conaffinity (and their bodies'). ADROIT's 19
+    explicit pairs between neighbouring fingers bypass those filters, and a compiled model
+    cannot drop a pair, so they stay: at α = 1 they leave four contacts of about 0.3 N
+    between the middle and ring fingers.
+    """
+
+    geoms: tuple[str, ...]
+    contype: tuple[int, ...]        # the source robot's values, restored below α = 1
+    conaffinity: tuple[int, ...]
+
+    @staticmethod
+    def cut(alpha: np.ndarray) -> bool:
+        """Whether α is the target robot, where the remnants do not collide."""
+        return bool(alpha.size) and bool(np.all(alpha == 1.0))
+
+
+@dataclass(frozen=True)
 class EvolutionParameter:
     """One row of the paper's table (appendix A, tables 3 and 4)."""
 
@@ -167,9 +202,11 @@ class EvolutionParameter:
 class EvolutionSpace:
     """The D parameters of one robot, in the paper's order."""
 
-    def __init__(self, robot: str, parameters: Sequence[EvolutionParameter]):
+    def __init__(self, robot: str, parameters: Sequence[EvolutionParameter],
+                 remnants: TargetRemnants | None = None):
         self.robot = robot
         self.parameters: tuple[EvolutionParameter, ...] = tuple(parameters)
+        self.remnants = remnants
         names = [p.name for p in self.parameters]
         if len(set(names)) != len(names):
             raise ValueError("duplicate evolution parameter names")
@@ -267,6 +304,10 @@ class EvolutionSpace:
                 if b.attr == "quat":
                     current /= np.linalg.norm(current)
                 setattr(element, b.attr, current if current.size > 1 else float(current[0]))
+        if self.remnants is not None and self.remnants.cut(alpha):
+            for name in self.remnants.geoms:
+                geom = spec.geom(name)
+                geom.contype = geom.conaffinity = 0
 
 
 class InPlaceEvolver:
@@ -307,6 +348,7 @@ class InPlaceEvolver:
         quat_rows = {int(f) // 4 for name, _, fl, *_ in self._writes if name == "body_quat" for f in fl}
         self._quat_rows = np.array(sorted(quat_rows), dtype=int)
         self._hulls = HullScaler(space, model)
+        self._remnants = _RemnantWriter(space.remnants, model) if space.remnants else None
 
     def field_values(self, field: str, alpha, base: np.ndarray) -> np.ndarray:
         """``base`` (a copy of one model field) with every entry the evolution binds set to its
@@ -333,6 +375,8 @@ class InPlaceEvolver:
             value = src + alpha[params] * span
             getattr(m, name).reshape(-1)[flat] = self._signs[name] * np.exp(value) if log else value
         self._hulls.apply(alpha)
+        if self._remnants is not None:
+            self._remnants.apply(alpha)
         if self._quat_rows.size:
             q = m.body_quat[self._quat_rows]
             m.body_quat[self._quat_rows] = q / np.linalg.norm(q, axis=1, keepdims=True)
@@ -373,3 +417,29 @@ class HullScaler:
             m.geom_aabb[g] = h.aabb * s
             m.geom_rbound[g] = h.rbound * s
             m.geom_size[g] = h.size * s
+
+
+class _RemnantWriter:
+    """:class:`TargetRemnants` on a compiled model: the geoms' contype/conaffinity and their
+    bodies' (the compiler's OR over a body's geoms, which the broad phase reads)."""
+
+    def __init__(self, remnants: TargetRemnants, model: mujoco.MjModel):
+        self.model = model
+        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in remnants.geoms]
+        missing = [g for g, i in zip(remnants.geoms, ids, strict=True) if i < 0]
+        if missing:
+            raise KeyError(f"model has no remnant geom(s) {missing}")
+        self._geoms = np.array(ids, dtype=int)
+        self._contype = np.array(remnants.contype, dtype=model.geom_contype.dtype)
+        self._conaffinity = np.array(remnants.conaffinity, dtype=model.geom_conaffinity.dtype)
+        bodies = np.unique(model.geom_bodyid[self._geoms])
+        self._bodies = [(int(b), np.flatnonzero(model.geom_bodyid == b)) for b in bodies]
+
+    def apply(self, alpha: np.ndarray) -> None:
+        m = self.model
+        cut = TargetRemnants.cut(alpha)
+        m.geom_contype[self._geoms] = 0 if cut else self._contype
+        m.geom_conaffinity[self._geoms] = 0 if cut else self._conaffinity
+        for body, geoms in self._bodies:
+            m.body_contype[body] = np.bitwise_or.reduce(m.geom_contype[geoms])
+            m.body_conaffinity[body] = np.bitwise_or.reduce(m.geom_conaffinity[geoms])

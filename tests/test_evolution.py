@@ -118,20 +118,16 @@ def test_in_place_equals_recompiled(robot):
     """set_alpha (field writes + mj_setConst) gives the same model and trajectory as a compile."""
     evolvable = EvolvableModel("door", robot)
     rng = np.random.default_rng(7)
-    for _ in range(3):
-        alpha = rng.uniform(0.0, 1.0, evolvable.space.dim)
+    dim = evolvable.space.dim
+    # the target itself too: the one robot whose hand remnants stop colliding
+    for alpha in [np.ones(dim)] + [rng.uniform(0.0, 1.0, dim) for _ in range(3)]:
         evolvable.set_alpha(alpha)
         fresh = compile_model("door", robot, alpha)
         a, b = _model_fields(evolvable.model), _model_fields(fresh)
         for name, value in a.items():
             if "bvh" in name:
                 continue  # compile-time mid-phase trees; the assembly disables the mid-phase
-            other = b[name]
-            if value.dtype.kind == "f":
-                # mesh geom centres and dof_length go through the spec and back: ≤ 1 ulp-ish
-                assert np.allclose(value, other, rtol=1e-12, atol=1e-12), name
-            else:
-                assert np.array_equal(value, other), name
+            assert np.array_equal(value, b[name]), name
         lo, hi = evolvable.model.actuator_ctrlrange.T
         ctrl = rng.uniform(lo, hi, size=(200, evolvable.model.nu))
         assert np.array_equal(_rollout(evolvable.model, ctrl, evolvable),
@@ -194,3 +190,55 @@ def test_a_hull_scales_about_its_frame_and_needs_a_mesh_of_its_own():
     assert np.array_equal(model.mesh_vert[ta:ta + tn], fresh.mesh_vert[ta:ta + tn])
     with pytest.raises(ValueError, match="used by this geom alone"):
         InPlaceEvolver(_hull_space(model, "a"), model)   # "tet" is shared with geom b
+
+
+_REMNANT_XML = """
+<mujoco>
+  <worldbody>
+    <body name="finger">
+      <geom name="tip" size="0.01" contype="1" conaffinity="1"/>
+      <geom name="nail" size="0.005" pos="0.02 0 0" contype="2" conaffinity="0"/>
+      <geom name="skin" size="0.02" contype="0" conaffinity="0"/>
+    </body>
+    <body name="gripper">
+      <geom name="pad" size="0.01" pos="0.1 0 0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_remnants_stop_colliding_at_the_target_alone():
+    """Source-only collision geoms keep their contype/conaffinity (and their body's, which the
+    broad phase reads) at every α but α = 1, in place and through a spec alike."""
+    from herd_core.evolution import (
+        EvolutionParameter,
+        EvolutionSpace,
+        InPlaceEvolver,
+        TargetRemnants,
+    )
+
+    space = EvolutionSpace("toy", [EvolutionParameter(n, "palm", "toy", "toy", 0.0, 1.0, ())
+                                   for n in ("a", "b")],
+                           TargetRemnants(("tip", "nail"), (1, 2), (1, 0)))
+    model = mujoco.MjModel.from_xml_string(_REMNANT_XML)
+    evolver = InPlaceEvolver(space, model)
+    geoms = [model.geom(n).id for n in ("tip", "nail", "skin", "pad")]
+    finger, gripper = model.body("finger").id, model.body("gripper").id
+    for alpha, contype, conaffinity, body in (((1.0, 1.0), [0, 0, 0, 1], [0, 0, 0, 1], (0, 0)),
+                                              ((1.0, 0.999), [1, 2, 0, 1], [1, 0, 0, 1], (3, 1)),
+                                              ((0.0, 0.0), [1, 2, 0, 1], [1, 0, 0, 1], (3, 1))):
+        alpha = np.array(alpha)
+        evolver.apply(alpha)
+        assert model.geom_contype[geoms].tolist() == contype, alpha
+        assert model.geom_conaffinity[geoms].tolist() == conaffinity, alpha
+        assert (model.body_contype[finger], model.body_conaffinity[finger]) == body, alpha
+        assert (model.body_contype[gripper], model.body_conaffinity[gripper]) == (1, 1)
+        spec = mujoco.MjSpec.from_string(_REMNANT_XML)
+        space.apply_to_spec(spec, alpha)
+        fresh = spec.compile()
+        for name in ("geom_contype", "geom_conaffinity", "body_contype", "body_conaffinity"):
+            assert np.array_equal(getattr(model, name), getattr(fresh, name)), (alpha, name)
+    with pytest.raises(KeyError, match="no remnant geom"):
+        InPlaceEvolver(EvolutionSpace("toy", space.parameters,
+                                      TargetRemnants(("thumb",), (1,), (1,))), model)

@@ -525,8 +525,10 @@ def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Pa
     try:
         _add_phase(tmp_path / "run", 3, ex.run.phase_alpha(2), ex.replay.obs_dim,
                    ex.replay.act_dim)
+        # The follower may read the folder between the phase file and its metrics record, as
+        # it may a live transfer's; it catches up on its next look.
         deadline = time.perf_counter() + 10
-        while "4 phases" not in ex.run_md.content:
+        while "4 phases" not in ex.run_md.content or len(ex.run_success_plot.data[1]) < 4:
             assert time.perf_counter() < deadline, ex.run_md.content
             time.sleep(0.05)
         ex.settle()

@@ -217,6 +217,54 @@ def test_robot_parts_do_not_touch_each_other_at_reset(robot, a):
     assert _robot_self_contacts(env) == []
 
 
+@pytest.mark.parametrize("robot", herd_core.ROBOTS)
+def test_the_target_robot_keeps_no_colliding_hand_parts(robot, tmp_path):
+    """At α = 1 the ε-sized ADROIT parts touch nothing but through ADROIT's explicit finger
+    pairs, under 1 N in all (they pressed about 260 N on each other inside ADROIT's unshrunk
+    0.5 mm margin: 14 contacts on the Sawyer); just short of it they still collide, as at
+    every α on the way; the exported target carries the same."""
+    env = herd_core.make_env("door", robot)
+    m, d, space = env.model, env.data, env.space
+    remnants = {m.geom(g).id for g in space.remnants.geoms}
+    hand = {m.body(b).id for b in env.evolvable.assembly.hand_bodies}
+    assert {int(m.geom_bodyid[g]) for g in remnants} <= hand and len(remnants) >= 20
+    pairs = {frozenset((int(g1), int(g2))) for g1, g2 in zip(m.pair_geom1, m.pair_geom2, strict=True)}
+
+    def remnant_contacts() -> tuple[int, float]:
+        """Contacts of a remnant outside the explicit pairs, and the pairs' normal force."""
+        others, force = 0, 0.0
+        for i, c in enumerate(d.contact[:d.ncon]):
+            if {int(c.geom1), int(c.geom2)} & remnants:
+                if frozenset((int(c.geom1), int(c.geom2))) in pairs:
+                    f = np.zeros(6)
+                    mujoco.mj_contactForce(m, d, i, f)
+                    force += f[0]
+                else:
+                    others += 1
+        return others, force
+
+    for a in (1.0, 0.999):
+        env.reset(seed=0)
+        env.set_alpha(np.full(space.dim, a))
+        env.reset(seed=0)
+        for _ in range(20):
+            env.step(np.zeros(env.action_space.shape))
+        others, pair_force = remnant_contacts()
+        if a == 1.0:
+            assert others == 0 and pair_force < 1.0
+            ids = sorted(remnants)
+            assert np.all(m.geom_contype[ids] == 0) and np.all(m.geom_conaffinity[ids] == 0)
+        else:
+            ids = [m.geom(g).id for g in space.remnants.geoms]
+            assert m.geom_contype[ids].tolist() == list(space.remnants.contype)
+            if robot == "sawyer":
+                assert others > 0   # what the cut removes at the target
+    path = herd_core.export_mjcf("door", robot, np.ones(space.dim), tmp_path / "target.xml")
+    exported = mujoco.MjModel.from_xml_path(str(path))
+    ids = [exported.geom(g).id for g in space.remnants.geoms]
+    assert np.all(exported.geom_contype[ids] == 0) and np.all(exported.geom_conaffinity[ids] == 0)
+
+
 def test_jaco_hulls_grow_with_their_part_and_its_fingers_stay_in_sync():
     """A growing part's collision mesh is scaled with the part (radius, box, vertices), in the
     simulation, the from-scratch compile and the exported file alike; the three synchronised

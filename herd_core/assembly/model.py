@@ -1,7 +1,8 @@
 """Compiled evolvable models: one compile per (task, robot), α applied in place afterwards.
 
 :func:`compile_model` is the from-scratch reference (α written into the MjSpec, then compiled,
-then the collision hulls scaled, which a spec cannot do without re-centring them);
+then the collision hulls scaled and the mesh geoms' bound positions written, which a spec
+cannot hold without the compiler re-centring them);
 :class:`EvolvableModel` is what simulation uses (α written into the compiled model). Both end
 with :func:`settle`, so they agree to the bit (``tests/test_evolution.py``).
 """
@@ -69,8 +70,23 @@ def compile_model(task: str, robot: str, alpha=None) -> mujoco.MjModel:
     space.apply_to_spec(asm.spec, alpha)
     model = compile_quietly(asm.spec)
     HullScaler(space, model).apply(alpha)
+    _write_mesh_centres(model, space, alpha)
     settle(model)
     return model
+
+
+def _write_mesh_centres(model: mujoco.MjModel, space: EvolutionSpace, alpha: np.ndarray) -> None:
+    """Write the bound positions of mesh geoms as the in-place path does.
+
+    A spec holds a mesh geom's authored position, and the compiler adds the mesh's centre to
+    it; bound value + spec_offset + centre rounds differently from the bound value by up to an
+    ulp (seen on Jaco's finger hulls), and contacts amplify an ulp into 3e-5 within 200 steps.
+    The position is an input, θ(α), not something the compiler derives, so the from-scratch
+    path writes it like the hulls, by the binding's own expression."""
+    for a, p in zip(alpha, space.parameters, strict=True):
+        for b in p.bindings:
+            if b.spec_offset is not None and (b.kind, b.attr) == ("geom", "pos"):
+                model.geom_pos[model.geom(b.name).id, list(b.index)] = b.value(float(a))
 
 
 def _scale_hulls_in_spec(spec: mujoco.MjSpec, space: EvolutionSpace, alpha: np.ndarray) -> None:

@@ -40,7 +40,13 @@ import numpy as np
 
 from herd_core.assembly.build import ROBOT_BASE
 from herd_core.assembly.targets import compile_quietly
-from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding, HullBinding
+from herd_core.evolution import (
+    EvolutionParameter,
+    EvolutionSpace,
+    FieldBinding,
+    HullBinding,
+    TargetRemnants,
+)
 
 EPS = 1e-3           # what "zero" means for a scale: 45 mm → 0.045 mm, well under 1 mm
 MASS_EPS = 1e-4      # "negligible mass" ratio; zero mass would make locked dofs singular
@@ -365,7 +371,18 @@ def build_space(asm) -> EvolutionSpace:  # asm: herd_core.assembly.build.Assembl
     missing = [n for n in names if n not in params]
     if missing or len(params) != len(names):
         raise AssertionError(f"evolution table incomplete: missing {missing}")
-    return EvolutionSpace(asm.robot, [params[n] for n in names])
+    return EvolutionSpace(asm.robot, [params[n] for n in names], _hand_remnants(r, asm.hand_bodies))
+
+
+def _hand_remnants(r: _Reader, hand_bodies: Iterable[str]) -> TargetRemnants:
+    """Every collision geom of the ADROIT hand and forearm: all of them are ε-sized at α = 1."""
+    m = r.model
+    bodies = {m.body(b).id for b in hand_bodies}
+    geoms = [g for g in range(m.ngeom)
+             if m.geom_bodyid[g] in bodies and (m.geom_contype[g] or m.geom_conaffinity[g])]
+    return TargetRemnants(tuple(m.geom(g).name for g in geoms),
+                          tuple(int(m.geom_contype[g]) for g in geoms),
+                          tuple(int(m.geom_conaffinity[g]) for g in geoms))
 
 
 def _finger_joints(f: str) -> tuple[str, ...]:
