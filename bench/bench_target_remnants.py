@@ -28,26 +28,19 @@ def main() -> None:
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     from herd_core.env import make_env
+    from herd_core.evolution import RemnantWriter
 
     env = make_env("door", args.robot)
     m, d = env.model, env.data
-    remnants = env.space.remnants
-    ids = [m.geom(g).id for g in remnants.geoms]
-    bodies = sorted({int(m.geom_bodyid[g]) for g in ids})
+    # restores the source robot's collision flags: what the target would have without the cut
+    remnants = RemnantWriter(env.space.remnants, m)
     actions = 0.5 * np.random.default_rng(0).uniform(-1, 1, (args.steps, env.task.act_dim))
-
-    def restore_collisions() -> None:
-        m.geom_contype[ids], m.geom_conaffinity[ids] = remnants.contype, remnants.conaffinity
-        for b in bodies:
-            geoms = np.flatnonzero(m.geom_bodyid == b)
-            m.body_contype[b] = np.bitwise_or.reduce(m.geom_contype[geoms])
-            m.body_conaffinity[b] = np.bitwise_or.reduce(m.geom_conaffinity[geoms])
 
     def episode(cut: bool) -> tuple[float, float, float, np.ndarray]:
         env.reset(seed=0)
         env.set_alpha(np.ones(env.space.dim))   # the target robot: remnants cut
         if not cut:
-            restore_collisions()
+            remnants.apply(np.zeros(env.space.dim))
         env.reset(seed=0)
         ncon = nefc = 0
         path = np.empty((args.steps, 3))

@@ -348,7 +348,7 @@ class InPlaceEvolver:
         quat_rows = {int(f) // 4 for name, _, fl, *_ in self._writes if name == "body_quat" for f in fl}
         self._quat_rows = np.array(sorted(quat_rows), dtype=int)
         self._hulls = HullScaler(space, model)
-        self._remnants = _RemnantWriter(space.remnants, model) if space.remnants else None
+        self._remnants = RemnantWriter(space.remnants, model) if space.remnants else None
 
     def field_values(self, field: str, alpha, base: np.ndarray) -> np.ndarray:
         """``base`` (a copy of one model field) with every entry the evolution binds set to its
@@ -419,9 +419,10 @@ class HullScaler:
             m.geom_size[g] = h.size * s
 
 
-class _RemnantWriter:
+class RemnantWriter:
     """:class:`TargetRemnants` on a compiled model: the geoms' contype/conaffinity and their
-    bodies' (the compiler's OR over a body's geoms, which the broad phase reads)."""
+    bodies' (the compiler's OR over a body's geoms, which the broad phase reads), both states
+    worked out once here, since ``set_alpha`` runs once per sampled episode."""
 
     def __init__(self, remnants: TargetRemnants, model: mujoco.MjModel):
         self.model = model
@@ -432,14 +433,21 @@ class _RemnantWriter:
         self._geoms = np.array(ids, dtype=int)
         self._contype = np.array(remnants.contype, dtype=model.geom_contype.dtype)
         self._conaffinity = np.array(remnants.conaffinity, dtype=model.geom_conaffinity.dtype)
-        bodies = np.unique(model.geom_bodyid[self._geoms])
-        self._bodies = [(int(b), np.flatnonzero(model.geom_bodyid == b)) for b in bodies]
+        self._bodies = np.unique(model.geom_bodyid[self._geoms])
+        self._body_values = {}
+        for cut in (False, True):
+            contype, conaffinity = model.geom_contype.copy(), model.geom_conaffinity.copy()
+            contype[self._geoms] = 0 if cut else self._contype
+            conaffinity[self._geoms] = 0 if cut else self._conaffinity
+            rows = [np.flatnonzero(model.geom_bodyid == b) for b in self._bodies]
+            self._body_values[cut] = (
+                np.array([np.bitwise_or.reduce(contype[r]) for r in rows], dtype=contype.dtype),
+                np.array([np.bitwise_or.reduce(conaffinity[r]) for r in rows],
+                         dtype=conaffinity.dtype))
 
     def apply(self, alpha: np.ndarray) -> None:
         m = self.model
         cut = TargetRemnants.cut(alpha)
         m.geom_contype[self._geoms] = 0 if cut else self._contype
         m.geom_conaffinity[self._geoms] = 0 if cut else self._conaffinity
-        for body, geoms in self._bodies:
-            m.body_contype[body] = np.bitwise_or.reduce(m.geom_contype[geoms])
-            m.body_conaffinity[body] = np.bitwise_or.reduce(m.geom_conaffinity[geoms])
+        m.body_contype[self._bodies], m.body_conaffinity[self._bodies] = self._body_values[cut]
