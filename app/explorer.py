@@ -20,6 +20,7 @@ stop, ``env.alpha``, the target and the sliders agree (see ``tests/test_explorer
 from __future__ import annotations
 
 import contextlib
+import html
 import tempfile
 import threading
 import time
@@ -368,9 +369,11 @@ class Explorer:
             self.phase_slider.value = i
         self.phase_md.content = run.phase_markdown(i)
         j = run.phase_jacobian(i)
+        note = run.phase_jacobian_note(i)
         self.phase_bars.content = ("<i>this phase has no Jacobian (check passed or REvolveR)</i>"
                                    if j is None else
-                                   signed_bars(self.space.names, j, title=f"J of phase {i}"))
+                                   (f"<i>{html.escape(note)}</i>" if note else "")
+                                   + signed_bars(self.space.names, j, title=f"J of phase {i}"))
         if robot:
             self.set_all(run.phase_alpha(i))
             policy = run.phase_policy(i)

@@ -37,6 +37,19 @@ class RunView:
         j = self.phases[i].get("J")
         return None if j is None else np.asarray(j, dtype=np.float64)
 
+    def phase_jacobian_note(self, i: int) -> str:
+        """What a reader needs to read phase ``i``'s J: a flat sample explains J = 0."""
+        rec = self.phases[i]
+        rho = rec.get("jacobian_rho")
+        draws = int(rec.get("jacobian_draws") or 1)
+        sets = f" on {draws} scene sets" if draws > 1 else ""
+        if rho is not None and len(rho) and np.ptp(np.asarray(rho, dtype=np.float64)) == 0:
+            return (f"J = 0: all {len(rho)} rollouts{sets} returned {rho[0]:g}, so the step went "
+                    f"straight at the target (TransferConfig.jacobian_redraws draws new scenes)")
+        if draws > 1:
+            return f"J from {draws} scene sets (the first gave every robot the same return)"
+        return ""
+
     def phase_untrained(self, i: int) -> bool:
         """No NPG iteration ran up to the end of phase ``i``: its policy is the source's."""
         return all(int(p.get("train_iters_used") or 0) == 0 for p in self.phases[:i + 1])

@@ -360,7 +360,7 @@ def format_phase_rows(rows: list[dict]) -> list[str]:
         out.append(f"  {r['phase']:>5}  {span:<17}  {iters:>6}  {_cell(r['sim_episodes'], ','):>8}"
                    f"  {_cell(r['check_success_rate'], '.2f'):>5}"
                    f"  {_cell(r['success_rate'], '.2f'):>7}  {_cell(r['step_cos'], '+.2f'):>10}"
-                   f"  {_cell(r['jacobian_cos'], '+.2f'):>10}")
+                   f"  {'J = 0' if r.get('jacobian_zero') else _cell(r['jacobian_cos'], '+.2f'):>10}")
     return out
 
 

@@ -23,7 +23,9 @@ on F(1), ``final_train``: an NPG iteration on F(1)), ``phase``, ``e`` (iteration
 ``success_rate`` (this step's deterministic evaluation, or null when it evaluated nothing),
 ``batch_success_rate``, ``sim_episodes``, ``env_steps``, ``train_iters``, ``evaluations``
 (cumulative counts) and ``wall_time`` (seconds, cumulative over resumes). ``train`` records
-add the NPG statistics and the iteration's ``sample_time`` / ``update_time``.
+add the NPG statistics and the iteration's ``sample_time`` / ``update_time``. With
+``jacobian_redraws`` > 0, ``jacobian`` records and their phase files add ``jacobian_draws``
+(scene sets simulated; every one is in the counts).
 
 :func:`run_status` (what ``herd status`` prints) reads where a run stands without writing to
 it: running (a transfer holds ``.lock``), stopped (killed or out of budget; resumable),
@@ -375,9 +377,10 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per phase record: where it went, what it cost, and two diagnostics of DEPS.
 
     ``step_cos`` is the cosine between the step l and the straight line 1 − α; ``jacobian_cos``
-    the cosine between this phase's Jacobian and the previous estimated one. Two Jacobians a
+    the cosine between this phase's Jacobian and the previous non-zero one. Two Jacobians a
     step ξ apart should point alike; cosines that scatter around 0 (random directions in D
-    dimensions scatter by about 1/√D) say the estimates are mostly noise."""
+    dimensions scatter by about 1/√D) say the estimates are mostly noise. ``jacobian_zero``:
+    the estimate was exactly 0 (every rollout returned the same, so l went straight to 1)."""
     from herd_core.evolution import alpha_progress
 
     rows, previous_j = [], None
@@ -395,7 +398,8 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "success_rate": p.get("success_rate"),
             "step_cos": None if step is None or not start.size else
             _cosine(np.asarray(step, dtype=np.float64), 1.0 - start),
-            "jacobian_cos": None if j is None or previous_j is None else _cosine(j, previous_j)})
+            "jacobian_cos": None if j is None or previous_j is None else _cosine(j, previous_j),
+            "jacobian_zero": j is not None and not np.any(j)})
         if j is not None and np.any(j):
             previous_j = j
     return rows

@@ -15,6 +15,8 @@ Methods
   per robot (``jacobian_episodes`` to average more), least-squares J
   (:func:`herd_core.deps.estimate_jacobian`), l = J/‖J‖ + λ(1-α)/‖1-α‖ rescaled to ξ
   (:func:`herd_core.deps.step_direction`, which lands exactly on 1 once ‖1-α‖ ≤ ξ);
+  ``jacobian_redraws`` > 0 draws new scenes for the same deltas while all n+1 returns are
+  equal (see below);
 * ``train`` steps (lines 11-13), e = 0, 1, ...: one NPG iteration on ``batch_episodes``
   robots F(α + β·l), β ~ U(1-λ₁ᵉ, 1) per episode, until the evaluation on F(α+l) reaches q;
   then α ← clip(α+l) (line 15).
@@ -35,6 +37,13 @@ the policy drift, prior-implementations.md §7.3).
 All methods end with a *final phase* at α = 1: a fresh ``final_check`` evaluation (not for
 scratch), then training on F(1) until the evaluation reaches ``target_success`` (0.8). The
 final robot is always accepted on an evaluation made on it (no stale result, §7.2).
+
+A flat Jacobian sample: with deterministic rollouts on common scenes and the sparse return,
+every one of the n+1 robots can fail (or succeed) alike on one scene, so that all ρ_i are equal
+and J = 0; the step is then λ(1-α) alone. ``jacobian_redraws = k`` simulates the same n+1
+robots on up to k further scene sets, only while the returns so far are all equal, and averages
+every draw into ρ (a flat draw adds the same constant to every ρ_i, so J keeps its direction).
+Every redrawn episode is counted; the default 0 is Algorithm 1 as written.
 
 Robots α + β·l outside [0,1]^D (possible: l is not confined, and J may point outwards) are
 clipped into the box, since F is only defined there.
@@ -124,6 +133,7 @@ class TransferConfig(JsonConfig):
     jacobian_deterministic: bool = True  # mean actions in Jacobian rollouts (less noise in ρ)
     jacobian_common_seeds: bool = True   # the same scenes for all n+1 robots (common random numbers)
     jacobian_fit_offset: bool = False    # deps.estimate_jacobian(fit_offset=...)
+    jacobian_redraws: int = 0        # scene sets drawn again while all n+1 returns are equal
     revolver_step: str = "l2"        # "l2": ‖Δα‖₂ = ξ along 1 (λ → ∞); "scalar": a += ξ
     # -- policy optimisation (table 5) --
     batch_episodes: int = 12         # trajectories per NPG iteration
@@ -173,6 +183,7 @@ class TransferConfig(JsonConfig):
         need(0 < self.lambda1 < 1, f"lambda1 must lie in (0, 1), got {self.lambda1}")
         need(self.n_perturbations >= 1, f"n_perturbations must be >= 1, got {self.n_perturbations}")
         need(self.jacobian_episodes >= 1, "jacobian_episodes must be >= 1")
+        need(self.jacobian_redraws >= 0, f"jacobian_redraws must be >= 0, got {self.jacobian_redraws}")
         need(self.batch_episodes >= 1, f"batch_episodes must be >= 1, got {self.batch_episodes}")
         need(1 <= self.horizon <= HORIZON, f"horizon must be in 1..{HORIZON}, got {self.horizon}")
         need(self.step_size > 0, f"step_size must be > 0, got {self.step_size}")
@@ -423,21 +434,25 @@ class _Loop:
         mode = "clip" if cfg.perturbation_mode == "clip" else "flip"
         robots, used = perturbed_alphas(alpha, deltas, mode)
         robots = np.vstack([alpha[None], robots])        # δ₀ = 0 first
-        k = cfg.jacobian_episodes
-        if cfg.jacobian_common_seeds:
-            seeds = np.tile(self.seeds(k), robots.shape[0])
-        else:
-            seeds = self.seeds(k * robots.shape[0])
-        batch = self.simulate(np.repeat(robots, k, axis=0), seeds, cfg.jacobian_deterministic)
-        rho = batch.returns.reshape(robots.shape[0], k).mean(axis=1)
+        k, m = cfg.jacobian_episodes, robots.shape[0]
+        rho_sum, successes, draws = np.zeros(m), 0, 0
+        while draws == 0 or (draws <= cfg.jacobian_redraws and np.ptp(rho_sum) == 0):
+            seeds = np.tile(self.seeds(k), m) if cfg.jacobian_common_seeds else self.seeds(k * m)
+            batch = self.simulate(np.repeat(robots, k, axis=0), seeds, cfg.jacobian_deterministic)
+            rho_sum += batch.returns.reshape(m, k).mean(axis=1)
+            successes += int(batch.successes.sum())
+            draws += 1
+        rho = rho_sum / draws
         J = estimate_jacobian(used, rho[1:], float(rho[0]), fit_offset=cfg.jacobian_fit_offset)
         s["l"] = step_direction(J, alpha, cfg.lam, cfg.xi)
         check = s.pop("check_success_rate", None)
+        redrawn = {"jacobian_draws": draws} if cfg.jacobian_redraws else {}
         self.open_phase(next_alpha(alpha, s["l"]), counts, J=J.tolist(), jacobian_rho=rho.tolist(),
-                        jacobian_deltas=used.tolist(), check_success_rate=check, skipped=False)
+                        jacobian_deltas=used.tolist(), check_success_rate=check, skipped=False,
+                        **redrawn)
         s["stage"] = "train"
-        self.commit(self.base_record("jacobian") | {
-            "batch_success_rate": batch.success_rate, "jacobian_rho0": float(rho[0]),
+        self.commit(self.base_record("jacobian") | redrawn | {
+            "batch_success_rate": successes / (draws * k * m), "jacobian_rho0": float(rho[0]),
             "jacobian_rho_mean": float(rho.mean()), "J_norm": float(np.linalg.norm(J)),
             "l": s["l"].tolist()})
 

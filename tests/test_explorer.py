@@ -673,3 +673,24 @@ def test_a_phase_before_any_training_replays_the_runs_expert(tmp_path: Path) -> 
     assert view.phase_policy(3) is None
     expert.unlink()
     assert load_run(path).phase_policy(1) is None
+
+
+def test_a_flat_jacobian_sample_is_explained(tmp_path: Path) -> None:
+    """J = 0 from equal returns is not a bug to the reader: the phase view says why."""
+    from app.runview import load_run
+    from herd_core.runs import RunDir
+
+    path = tmp_path / "run"
+    RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": 2})
+    run = RunDir(path)
+    for phase, rho, draws in ((0, [-20.0] * 3, None), (1, [-20.0, 5.0, -20.0], 3),
+                              (2, [1.0, 2.0, 3.0], None), (3, [-20.0] * 3, 4)):
+        rec = {"phase": phase, "status": "done", "alpha_end": [0.1, 0.1], "J": [0.0, 0.0],
+               "jacobian_rho": rho} | ({"jacobian_draws": draws} if draws else {})
+        run.write_phase(phase, rec)
+    view = load_run(path)
+    notes = [view.phase_jacobian_note(i) for i in range(4)]
+    assert notes[0].startswith("J = 0: all 3 rollouts returned -20,") and "scene sets" not in notes[0]
+    assert notes[1].startswith("J from 3 scene sets")
+    assert notes[2] == ""
+    assert notes[3].startswith("J = 0: all 3 rollouts on 4 scene sets returned -20")

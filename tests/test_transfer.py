@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from herd_core.cli import format_status
+from herd_core.cli import format_phase_rows, format_status
 from herd_core.cli import main as cli_main
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir, progress_milestones, run_status
+from herd_core.runs import RunDir, phase_table, progress_milestones, run_status
 from herd_core.sampler import Batch, Trajectory
 from herd_core.transfer import TransferConfig, run
 
@@ -198,6 +198,51 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     table = format_status(st, phases=2).splitlines()
     assert "cos(J,J₋₁)" in table[-3] and table[-1].split()[0] == str(phases[-1]["phase"])
     assert len(st.to_json(phases=2)["phase_table"]) == 2
+
+
+class FlatSceneSampler(FakeSampler):
+    """FakeSampler whose even-seeded scenes give every robot the same return (as a scene on
+    which every nearby robot fails does), so a common-seed Jacobian sample of them is flat."""
+
+    def sample(self, policy, alphas, seeds, *a, **kw) -> Batch:
+        batch = super().sample(policy, alphas, seeds, *a, **kw)
+        for p in batch.paths:
+            if p.seed % 2 == 0:
+                p.rewards = p.sparse_rewards = p.dense_rewards = np.where(p.success, 10.0, -0.1)
+        return batch
+
+
+@pytest.mark.parametrize("redraws", [0, 3])
+def test_flat_jacobian_samples_are_drawn_again(tmp_path, npz_expert, redraws):
+    fake = FlatSceneSampler()
+    res = run(_fake_cfg(npz_expert, max_iters=200, jacobian_redraws=redraws), tmp_path / "r",
+              sampler_factory=lambda c: fake)
+    assert res.status == "done"
+    assert (res.sim_episodes, res.env_steps) == (fake.episodes, fake.env_steps)
+    metrics = RunDir(tmp_path / "r").metrics()
+    jacobians = [p for p in RunDir(tmp_path / "r").phases() if p.get("J") is not None]
+    draws = [p.get("jacobian_draws", 1) for p in jacobians]
+    assert [m.get("jacobian_draws", 1) for m in metrics if m["kind"] == "jacobian"] == draws
+    # every Jacobian step simulated its D+1 robots once per draw, evaluations 24 episodes
+    assert res.sim_episodes == 2 * res.train_iters + 24 * res.evaluations + (D + 1) * sum(draws)
+    flat = [p for p in jacobians if np.ptp(p["jacobian_rho"]) == 0]
+    for p, n in zip(jacobians, draws, strict=True):
+        J = np.array(p["J"])
+        if np.ptp(p["jacobian_rho"]) == 0:
+            assert not J.any() and n == redraws + 1     # flat after every allowed draw
+        else:                                            # averaging flat draws keeps J's direction
+            assert J @ np.ones(D) / np.linalg.norm(J) / np.sqrt(D) == pytest.approx(1)
+            assert n == 1 or redraws > 0
+    rows = phase_table(RunDir(tmp_path / "r").phases())
+    assert sum(r["jacobian_zero"] for r in rows) == len(flat)
+    assert sum("J = 0" in line for line in format_phase_rows(rows)) == len(flat)
+    if redraws == 0:
+        assert flat and set(draws) == {1}, "the seeds of this run do give flat samples"
+        assert "jacobian_draws" not in metrics[0] | jacobians[0]   # the old records, unchanged
+    else:
+        assert max(draws) > 1 and len(flat) < sum(n > 1 for n in draws)
+    with pytest.raises(ValueError, match="jacobian_redraws"):
+        _fake_cfg(npz_expert, jacobian_redraws=-1)
 
 
 def test_status_of_a_new_run_and_of_other_folders(tmp_path, capsys):
