@@ -423,6 +423,11 @@ def _transfer_lines(st) -> list[str]:
                 groups.setdefault(parameter_group(name), []).append(float(v))
             lines.append("  group means: " + ", ".join(f"{g} {np.mean(v):.2f}"
                                                         for g, v in groups.items()))
+    estimated = sum(r["jacobian"] for r in st.phase_rows)
+    if estimated:
+        zero = sum(r["jacobian_zero"] for r in st.phase_rows)
+        lines.append(f"  Jacobians: {estimated} estimated, {zero} of them 0 (every rollout "
+                     f"returned the same; see --jacobian-redraws)")
     return lines
 
 

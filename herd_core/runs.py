@@ -379,8 +379,8 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     ``step_cos`` is the cosine between the step l and the straight line 1 − α; ``jacobian_cos``
     the cosine between this phase's Jacobian and the previous non-zero one. Two Jacobians a
     step ξ apart should point alike; cosines that scatter around 0 (random directions in D
-    dimensions scatter by about 1/√D) say the estimates are mostly noise. ``jacobian_zero``:
-    the estimate was exactly 0 (every rollout returned the same, so l went straight to 1)."""
+    dimensions scatter by about 1/√D) say the estimates are mostly noise. ``jacobian``: the
+    phase estimated one; ``jacobian_zero``: the estimate was exactly 0 (every rollout returned the same, so l went straight to 1)."""
     from herd_core.evolution import alpha_progress
 
     rows, previous_j = [], None
@@ -399,7 +399,7 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "step_cos": None if step is None or not start.size else
             _cosine(np.asarray(step, dtype=np.float64), 1.0 - start),
             "jacobian_cos": None if j is None or previous_j is None else _cosine(j, previous_j),
-            "jacobian_zero": j is not None and not np.any(j)})
+            "jacobian": j is not None, "jacobian_zero": j is not None and not np.any(j)})
         if j is not None and np.any(j):
             previous_j = j
     return rows

@@ -236,6 +236,8 @@ def test_flat_jacobian_samples_are_drawn_again(tmp_path, npz_expert, redraws):
     rows = phase_table(RunDir(tmp_path / "r").phases())
     assert sum(r["jacobian_zero"] for r in rows) == len(flat)
     assert sum("J = 0" in line for line in format_phase_rows(rows)) == len(flat)
+    assert f"Jacobians: {len(jacobians)} estimated, {len(flat)} of them 0" in \
+        format_status(run_status(tmp_path / "r"))
     if redraws == 0:
         assert flat and set(draws) == {1}, "the seeds of this run do give flat samples"
         assert "jacobian_draws" not in metrics[0] | jacobians[0]   # the old records, unchanged
