@@ -380,7 +380,8 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     the cosine between this phase's Jacobian and the previous non-zero one. Two Jacobians a
     step ξ apart should point alike; cosines that scatter around 0 (random directions in D
     dimensions scatter by about 1/√D) say the estimates are mostly noise. ``jacobian``: the
-    phase estimated one; ``jacobian_zero``: the estimate was exactly 0 (every rollout returned the same, so l went straight to 1)."""
+    phase estimated one; ``jacobian_zero``: the estimate was exactly 0 (every rollout returned
+    the same, so l went straight to 1)."""
     from herd_core.evolution import alpha_progress
 
     rows, previous_j = [], None
