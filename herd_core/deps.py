@@ -268,3 +268,21 @@ def beta_schedule(rng: np.random.Generator, e: int, lambda1: float,
     if size is None:
         return float(rng.uniform(low, 1.0))
     return rng.uniform(low, 1.0, size=size)
+
+
+def jacobian_returns(simulate, draw_seeds, robots: np.ndarray, episodes: int = 1,
+                     redraws: int = 0, common_seeds: bool = True) -> tuple[np.ndarray, list]:
+    """ρ of each of the m robots (δ₀ first), from ``episodes`` rollouts each.
+
+    ``simulate(alphas, seeds)`` returns a batch with ``returns``; ``draw_seeds(n)`` gives n
+    scene seeds. While all m returns so far are equal (a flat sample: J = 0) and fewer than
+    ``redraws`` extra scene sets were drawn, the same robots run on a new set; every draw is
+    averaged into ρ (a flat draw adds one constant to every ρ_i). Returns ρ and the batches."""
+    k, m = int(episodes), robots.shape[0]
+    rho_sum, batches = np.zeros(m), []
+    while not batches or (len(batches) <= redraws and np.ptp(rho_sum) == 0):
+        seeds = np.tile(draw_seeds(k), m) if common_seeds else draw_seeds(k * m)
+        batch = simulate(np.repeat(robots, k, axis=0), seeds)
+        rho_sum += batch.returns.reshape(m, k).mean(axis=1)
+        batches.append(batch)
+    return rho_sum / len(batches), batches

@@ -85,6 +85,7 @@ from herd_core.config import JsonConfig
 from herd_core.deps import (
     beta_schedule,
     estimate_jacobian,
+    jacobian_returns,
     next_alpha,
     perturbed_alphas,
     sample_sphere,
@@ -434,15 +435,11 @@ class _Loop:
         mode = "clip" if cfg.perturbation_mode == "clip" else "flip"
         robots, used = perturbed_alphas(alpha, deltas, mode)
         robots = np.vstack([alpha[None], robots])        # δ₀ = 0 first
-        k, m = cfg.jacobian_episodes, robots.shape[0]
-        rho_sum, successes, draws = np.zeros(m), 0, 0
-        while draws == 0 or (draws <= cfg.jacobian_redraws and np.ptp(rho_sum) == 0):
-            seeds = np.tile(self.seeds(k), m) if cfg.jacobian_common_seeds else self.seeds(k * m)
-            batch = self.simulate(np.repeat(robots, k, axis=0), seeds, cfg.jacobian_deterministic)
-            rho_sum += batch.returns.reshape(m, k).mean(axis=1)
-            successes += int(batch.successes.sum())
-            draws += 1
-        rho = rho_sum / draws
+        rho, batches = jacobian_returns(
+            lambda a, seeds: self.simulate(a, seeds, cfg.jacobian_deterministic), self.seeds,
+            robots, cfg.jacobian_episodes, cfg.jacobian_redraws, cfg.jacobian_common_seeds)
+        draws = len(batches)
+        successes = sum(int(b.successes.sum()) for b in batches)
         J = estimate_jacobian(used, rho[1:], float(rho[0]), fit_offset=cfg.jacobian_fit_offset)
         s["l"] = step_direction(J, alpha, cfg.lam, cfg.xi)
         check = s.pop("check_success_rate", None)
@@ -452,7 +449,7 @@ class _Loop:
                         **redrawn)
         s["stage"] = "train"
         self.commit(self.base_record("jacobian") | redrawn | {
-            "batch_success_rate": successes / (draws * k * m), "jacobian_rho0": float(rho[0]),
+            "batch_success_rate": successes / sum(b.episodes for b in batches), "jacobian_rho0": float(rho[0]),
             "jacobian_rho_mean": float(rho.mean()), "J_norm": float(np.linalg.norm(J)),
             "l": s["l"].tolist()})
 

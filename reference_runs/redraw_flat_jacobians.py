@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from herd_core.deps import estimate_jacobian
+from herd_core.deps import estimate_jacobian, jacobian_returns
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.runs import RunDir
@@ -59,18 +59,18 @@ def main(argv: list[str] | None = None) -> int:
             alpha, used = np.asarray(rec["alpha_start"]), np.asarray(rec["jacobian_deltas"])
             robots = np.vstack([alpha[None], alpha + used])
             rng = np.random.default_rng(args.seed + phase)
-            rho_sum, draws = np.zeros(len(robots)), []
-            while not draws or (len(draws) < args.max_draws and np.ptp(rho_sum) == 0):
-                seeds = np.tile(rng.integers(0, 2**31 - 1, size=k), len(robots))
-                batch = sampler.sample(policy, np.repeat(robots, k, axis=0), seeds,
-                                       deterministic=bool(cfg.get("jacobian_deterministic", True)),
-                                       reward=cfg.get("reward", "sparse"))
-                rho = batch.returns.reshape(len(robots), k).mean(axis=1)
-                rho_sum += rho
-                draws.append({"spread": round(float(np.ptp(rho)), 3),
-                              "distinct": len(np.unique(rho)),
-                              "success_rate": round(batch.success_rate, 3)})
-            J = estimate_jacobian(used, rho_sum[1:] / len(draws), rho_sum[0] / len(draws))
+            rho, batches = jacobian_returns(
+                lambda a, seeds, policy=policy: sampler.sample(
+                    policy, a, seeds, deterministic=bool(cfg.get("jacobian_deterministic", True)),
+                    reward=cfg.get("reward", "sparse")),
+                lambda n, rng=rng: rng.integers(0, 2**31 - 1, size=n), robots, k,
+                args.max_draws - 1)
+            draws = []
+            for b in batches:
+                r = b.returns.reshape(len(robots), k).mean(axis=1)
+                draws.append({"spread": round(float(np.ptp(r)), 3), "distinct": len(np.unique(r)),
+                              "success_rate": round(b.success_rate, 3)})
+            J = estimate_jacobian(used, rho[1:], float(rho[0]))
             print(json.dumps({"phase": phase, "recorded_spread": float(np.ptp(rec["jacobian_rho"])),
                               "draws": draws, "J_norm": round(float(np.linalg.norm(J)), 3)}),
                   flush=True)
