@@ -390,6 +390,7 @@ class Explorer:
                             episodes=int(self.episodes_number.value),
                             horizon=int(self.horizon_number.value),
                             reward=str(self.reward_dropdown.value),
+                            redraws=int(self.redraws_number.value),
                             deterministic=self.config.deps.deterministic,
                             mode=self.config.deps.mode)
 
@@ -481,10 +482,17 @@ class Explorer:
             reference_label="straight line to the target, same length")
         angle = "undefined" if result.angle is None else f"{result.angle:.1f}°"
         top = np.argsort(-np.abs(result.J))[:3]
+        sets = f" ({result.draws} scene sets)" if result.draws > 1 else ""
+        if not result.J.any():
+            first = (f"**J = 0**: all {result.rho.size + 1} rollouts returned "
+                     f"{result.rho0:.3g}{sets}, so the step goes straight at the target; "
+                     "raise *redraws if flat*, the episodes or the steps, or use the dense "
+                     "reward")
+        else:
+            first = (f"‖J‖ = {np.linalg.norm(result.J):.3g}, ρ₀ = {result.rho0:.3g}{sets}; "
+                     "strongest: " + ", ".join(f"{names[i]} ({result.J[i]:+.3g})" for i in top))
         self.deps_md.content = (
-            f"‖J‖ = {np.linalg.norm(result.J):.3g}, ρ₀ = {result.rho0:.3g}; strongest: "
-            + ", ".join(f"{names[i]} ({result.J[i]:+.3g})" for i in top)
-            + f"  \n‖l‖ = {np.linalg.norm(result.l):.3f}, angle to the straight line "
+            first + f"  \n‖l‖ = {np.linalg.norm(result.l):.3f}, angle to the straight line "
             f"**{angle}**; {result.wall_time:.1f} s")
         self.step_button.disabled = not np.array_equal(result.alpha, self.env.alpha)
         self.step_button.hint = "α ← clip(α + l)"
@@ -660,6 +668,10 @@ class Explorer:
                                                  max=200, step=1)
             self.reward_dropdown = gui.add_dropdown("reward", ("dense", "sparse"),
                                                     initial_value=d.reward)
+            self.redraws_number = gui.add_number(
+                "redraws if flat", d.redraws, min=0, max=10, step=1,
+                hint="while all n + 1 returns are equal (J = 0), simulate the same robots on "
+                     "up to this many new scene sets (herd transfer --jacobian-redraws)")
             self.jacobian_button = gui.add_button("Estimate Jacobian", icon=viser.Icon.MATH)
             self.job_bar = gui.add_progress_bar(0.0)
             self.job_text = gui.add_markdown("")

@@ -28,6 +28,7 @@ from app.morph import step_angle
 from herd_core.deps import (
     beta_schedule,
     estimate_jacobian,
+    jacobian_returns,
     next_alpha,
     perturbed_alphas,
     sample_sphere,
@@ -62,6 +63,7 @@ class DepsSettings:
     reward: str = "dense"               # dense: informative even with zero actions
     deterministic: bool = True          # mean actions: less noise in ρ
     mode: Literal["flip", "clip"] = "flip"  # deps.perturbed_alphas
+    redraws: int = 0                    # extra scene sets while the sample is flat (J = 0)
 
     def n(self, dim: int) -> int:
         return int(self.n_perturbations) if self.n_perturbations is not None else dim + 8
@@ -79,6 +81,7 @@ class JacobianResult:
     episodes: int
     env_steps: int
     wall_time: float
+    draws: int = 1                # common scene sets simulated (> 1: earlier ones were flat)
 
     @property
     def next_alpha(self) -> np.ndarray:
@@ -88,7 +91,11 @@ class JacobianResult:
 def estimate_jacobian_job(sampler, policy: GaussianMLPPolicy, alpha: np.ndarray,
                           settings: DepsSettings, seed: int, report: Report,
                           check: Callable[[], None], chunk: int = 8) -> JacobianResult:
-    """n perturbed robots + the current one, rolled out in chunks (progress between them)."""
+    """n perturbed robots + the current one, rolled out in chunks (progress between them).
+
+    ρ comes from ``herd_core.deps.jacobian_returns``, as in a transfer: with
+    ``settings.redraws`` > 0 a flat sample (all n + 1 returns equal) is simulated again on new
+    common scenes."""
     t0 = time.perf_counter()
     alpha = np.asarray(alpha, dtype=np.float64)
     dim = alpha.size
@@ -96,32 +103,45 @@ def estimate_jacobian_job(sampler, policy: GaussianMLPPolicy, alpha: np.ndarray,
     if n < dim:
         raise ValueError(f"{n} perturbations < D = {dim}: the least-squares Jacobian needs "
                          f"at least one per evolution parameter")
+    if settings.redraws < 0:
+        raise ValueError(f"redraws must be >= 0, got {settings.redraws}")
     rng = np.random.default_rng(seed)
     deltas = sample_sphere(rng, n, dim, settings.radius)
     robots, used = perturbed_alphas(alpha, deltas, settings.mode)
     robots = np.vstack([alpha[None], robots])  # δ₀ = 0 first
-    k = int(settings.episodes)
-    seeds = np.tile(rng.integers(0, _SEED_HIGH, size=k), robots.shape[0])  # common scenes
-    alphas = np.repeat(robots, k, axis=0)
-    total = alphas.shape[0]
-    returns = np.zeros(total)
-    steps = 0
-    report(0.0, f"0 / {total} episodes")
-    for a in range(0, total, chunk):
-        check()
-        b = min(a + chunk, total)
-        batch = sampler.sample(policy, alphas[a:b], seeds[a:b], settings.deterministic,
-                               settings.reward, horizon=settings.horizon)
-        returns[a:b] = batch.returns
-        steps += batch.env_steps
-        report(b / total, f"{b} / {total} episodes")
-    rho = returns.reshape(robots.shape[0], k).mean(axis=1)
+    steps = draws = 0
+
+    def simulate(alphas: np.ndarray, seeds: np.ndarray) -> _Returns:
+        nonlocal steps, draws
+        total, draws = alphas.shape[0], draws + 1
+        returns = np.zeros(total)
+        label = f"flat: scene set {draws}: " if draws > 1 else ""
+        report(0.0, f"{label}0 / {total} episodes")
+        for a in range(0, total, chunk):
+            check()
+            b = min(a + chunk, total)
+            batch = sampler.sample(policy, alphas[a:b], seeds[a:b], settings.deterministic,
+                                   settings.reward, horizon=settings.horizon)
+            returns[a:b] = batch.returns
+            steps += batch.env_steps
+            report(b / total, f"{label}{b} / {total} episodes")
+        return _Returns(returns)
+
+    rho, batches = jacobian_returns(simulate, lambda k: rng.integers(0, _SEED_HIGH, size=k),
+                                    robots, settings.episodes, settings.redraws)
     J = estimate_jacobian(used, rho[1:], float(rho[0]))
     l = step_direction(J, alpha, settings.lam, settings.xi)  # noqa: E741
     straight = step_direction(np.zeros(dim), alpha, np.inf, settings.xi)
     return JacobianResult(alpha=alpha, J=J, l=l, straight=straight, angle=step_angle(l, alpha),
-                          rho0=float(rho[0]), rho=rho[1:], episodes=total, env_steps=steps,
-                          wall_time=time.perf_counter() - t0)
+                          rho0=float(rho[0]), rho=rho[1:],
+                          episodes=robots.shape[0] * int(settings.episodes) * len(batches),
+                          env_steps=steps, wall_time=time.perf_counter() - t0,
+                          draws=len(batches))
+
+
+@dataclass(frozen=True)
+class _Returns:
+    returns: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from app.morph import (
 )
 from app.plots import count_bars, signed_bars
 from app.scene import decimate_mesh
-from app.work import DepsSettings, TrainSettings
+from app.work import DepsSettings, TrainSettings, estimate_jacobian_job, zero_policy
 from herd_core.evolution import EvolutionParameter, EvolutionSpace, FieldBinding
 from herd_core.policy import GaussianMLPPolicy
 
@@ -272,6 +272,57 @@ def test_jacobian_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
     np.testing.assert_allclose(ex.env.alpha, expected)
     assert np.linalg.norm(ex.env.alpha - 0.2) == pytest.approx(ex.config.deps.xi, rel=1e-6)
     assert ex.step_button.disabled  # the estimate belongs to the old robot
+
+
+def test_a_flat_jacobian_is_drawn_again_and_explained(ex: Explorer) -> None:
+    # Zero actions for 3 steps never open the door: every sparse return is the same.
+    ex.reward_dropdown.value = "sparse"
+    ex.redraws_number.value = 2
+    try:
+        ex.jacobian_button.value = True
+        assert ex.wait_for_jobs()
+        result = ex._jacobian  # noqa: SLF001 (what the page shows)
+        assert result is not None and result.draws == 3
+        assert not result.J.any()
+        assert result.episodes == 3 * (ex.space.dim + 8 + 1)
+        assert "J = 0" in ex.deps_md.content and "3 scene sets" in ex.deps_md.content
+    finally:
+        ex.reward_dropdown.value = "dense"
+        ex.redraws_number.value = 0
+
+
+class _HalfFlatSampler:
+    """Returns g·α, except on even scene seeds, where every robot returns -20 (flat)."""
+
+    def __init__(self, g: np.ndarray) -> None:
+        self.g = g
+
+    def sample(self, policy, alphas, seeds, deterministic, reward, horizon):  # noqa: ANN001
+        returns = np.where(np.asarray(seeds) % 2 == 0, -20.0, np.asarray(alphas) @ self.g)
+        return type("B", (), {"returns": returns, "env_steps": 3 * returns.size})()
+
+
+@pytest.mark.parametrize("redraws", [0, 8])
+def test_jacobian_job_redraws_flat_samples(redraws: int) -> None:
+    dim = 6
+    g = np.linspace(-1.0, 1.0, dim)
+    settings = DepsSettings(n_perturbations=12, redraws=redraws)
+    policy = zero_policy(3, 2)
+    # A seed whose first scene set is flat.
+    seed = next(s for s in range(100) if not estimate_jacobian_job(
+        _HalfFlatSampler(g), policy, np.full(dim, 0.5), DepsSettings(n_perturbations=12), s,
+        lambda f, t: None, lambda: None).J.any())
+    reports: list[str] = []
+    result = estimate_jacobian_job(_HalfFlatSampler(g), policy, np.full(dim, 0.5), settings,
+                                   seed, lambda f, t: reports.append(t), lambda: None, chunk=5)
+    assert result.episodes == 13 * result.draws and result.env_steps == 3 * result.episodes
+    if redraws == 0:
+        assert result.draws == 1 and not result.J.any()
+    else:
+        assert 1 < result.draws <= 1 + redraws
+        assert any(t.startswith("flat: scene set 2") for t in reports)
+        cos = result.J @ g / np.linalg.norm(result.J) / np.linalg.norm(g)
+        assert cos > 0.999
 
 
 def test_sweep_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
