@@ -423,12 +423,26 @@ def _transfer_lines(st) -> list[str]:
                 groups.setdefault(parameter_group(name), []).append(float(v))
             lines.append("  group means: " + ", ".join(f"{g} {np.mean(v):.2f}"
                                                         for g, v in groups.items()))
+            behind = lagging_parameters(names, a)
+            if behind:
+                lines.append("  furthest behind: " + ", ".join(f"{n} {v:.2f}" for n, v in behind))
     estimated = sum(r["jacobian"] for r in st.phase_rows)
     if estimated:
         zero = sum(r["jacobian_zero"] for r in st.phase_rows)
         lines.append(f"  Jacobians: {estimated} estimated, {zero} of them 0 (every rollout "
                      f"returned the same; see --jacobian-redraws)")
     return lines
+
+
+def lagging_parameters(names, alpha, count: int = 3, gap: float = 0.05
+                       ) -> list[tuple[str, float]]:
+    """Up to ``count`` parameters at least ``gap`` below the mean α, lowest first: the ones a
+    DEPS run is leaving behind (none on REvolveR's diagonal)."""
+    import numpy as np
+
+    a = np.asarray(alpha, dtype=np.float64)
+    order = [int(i) for i in np.argsort(a, kind="stable")[:count]]
+    return [(names[i], float(a[i])) for i in order if a[i] <= a.mean() - gap]
 
 
 def _count_lines(st, lines: list[str], transfer: bool) -> None:

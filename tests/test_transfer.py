@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from herd_core.cli import format_phase_rows, format_status
+from herd_core.cli import format_phase_rows, format_status, lagging_parameters
 from herd_core.cli import main as cli_main
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.runs import RunDir, phase_table, progress_milestones, run_status
@@ -593,3 +593,10 @@ def test_snapshot_keeps_a_resumable_run_without_the_third_party_expert(tmp_path,
     assert len(untimed(copy)) == 3 and untimed(copy) == untimed(out)
     with pytest.raises(SystemExit, match="not a run folder"):
         snapshot.main([str(tmp_path / "none"), "--into", str(into)])
+
+
+def test_status_names_the_parameters_left_behind() -> None:
+    names = ("a", "b", "c", "d", "e")
+    assert lagging_parameters(names, [0.8, 0.5, 0.8, 0.79, 0.6]) == [("b", 0.5), ("e", 0.6)]
+    assert lagging_parameters(names, [0.4] * 5) == []       # REvolveR's diagonal
+    assert [n for n, _ in lagging_parameters(names, [0.0, 0.0, 0.0, 0.0, 1.0])] == ["a", "b", "c"]
