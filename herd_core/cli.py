@@ -451,8 +451,9 @@ def _count_lines(st, lines: list[str], transfer: bool) -> None:
     c, last = st.config, st.last
     ev = st.last_evaluation
     if ev is not None:
-        how = (f"{c.get('eval_episodes')} deterministic episodes; q = {c.get('q')}" if transfer
-               else "deterministic")
+        kind = "deterministic" if c.get("eval_deterministic", True) else "stochastic"
+        how = (f"{c.get('eval_episodes')} {kind} episodes; q = {c.get('q')}" if transfer
+               else kind)
         lines.append(f"  last evaluation: success {ev['success_rate']:.3f} ({ev['kind']}, {how})")
     lines.append(f"  {last['train_iters']:,} NPG iterations, {last['sim_episodes']:,} simulation "
                  f"episodes ({last.get('evaluations', 0):,} evaluations), "

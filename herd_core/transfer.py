@@ -52,7 +52,9 @@ Evaluation protocol
 -------------------
 An evaluation runs ``eval_episodes`` (24) episodes with the deterministic (mean) policy on one
 robot, each scene drawn from fresh seeds, and reports the fraction of successful episodes
-(success = more than 25 successful steps). During training it happens after every
+(success = more than 25 successful steps). ``eval_deterministic = False`` samples the actions
+instead, as training does: NPG improves the stochastic policy, and late in a hand-to-robot
+transfer its mean can get worse while the sampled policy gets better. During training it happens after every
 ``eval_every``-th iteration of a phase and after any iteration whose stochastic training batch
 already reaches the phase's threshold (``eval_on_batch_success``).
 
@@ -150,6 +152,7 @@ class TransferConfig(JsonConfig):
     eval_episodes: int = 24
     eval_every: int = 5
     eval_on_batch_success: bool = True
+    eval_deterministic: bool = True  # mean actions in evaluations; False: sampled, as trained
     # -- budget and runtime --
     max_iters: int | None = None     # NPG iterations in total; None: until finished
     workers: int = 2
@@ -346,7 +349,8 @@ class _Loop:
 
     def evaluate(self, alpha: np.ndarray) -> float:
         n = self.cfg.eval_episodes
-        batch = self.simulate(np.tile(alpha, (n, 1)), self.seeds(n), deterministic=True)
+        batch = self.simulate(np.tile(alpha, (n, 1)), self.seeds(n),
+                              deterministic=self.cfg.eval_deterministic)
         self.s["evaluations"] += 1
         self.s["last_success_rate"] = batch.success_rate
         return batch.success_rate

@@ -600,3 +600,31 @@ def test_status_names_the_parameters_left_behind() -> None:
     assert lagging_parameters(names, [0.8, 0.5, 0.8, 0.79, 0.6]) == [("b", 0.5), ("e", 0.6)]
     assert lagging_parameters(names, [0.4] * 5) == []       # REvolveR's diagonal
     assert [n for n, _ in lagging_parameters(names, [0.0, 0.0, 0.0, 0.0, 1.0])] == ["a", "b", "c"]
+
+
+class ModeRecordingSampler(FakeSampler):
+    """FakeSampler that notes whether each call of a given size sampled its actions."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.modes: dict[int, set[bool]] = {}
+
+    def sample(self, policy, alphas, seeds, deterministic=False, *a, **kw) -> Batch:
+        self.modes.setdefault(len(alphas), set()).add(bool(deterministic))
+        return super().sample(policy, alphas, seeds, deterministic, *a, **kw)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_evaluations_follow_eval_deterministic(tmp_path, npz_expert, capsys, deterministic):
+    fake = ModeRecordingSampler()
+    res = run(_fake_cfg(npz_expert, max_iters=20, eval_deterministic=deterministic),
+              tmp_path / "r", sampler_factory=lambda c: fake)
+    assert res.evaluations > 0
+    assert fake.modes[24] == {deterministic}           # every evaluation, mean or sampled
+    assert fake.modes[2] == {False}                     # training batches always sample
+    kind = "deterministic" if deterministic else "stochastic"
+    assert f"24 {kind} episodes" in format_status(run_status(tmp_path / "r"))
+    # the CLI flag of the same field; a run without the field in config.json reads True
+    assert cli_main(["transfer", "--out", str(tmp_path / "r"), "--resume", "--workers", "0",
+                     "--eval-deterministic", str(not deterministic)]) == 2
+    assert "eval_deterministic" in capsys.readouterr().err
