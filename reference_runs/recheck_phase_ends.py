@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--phases", default="0-999999", help="a range FIRST-LAST (inclusive)")
     p.add_argument("--episodes", type=int, default=48, help="fresh episodes per phase")
     p.add_argument("--seed", type=int, default=777, help="scene seed of every re-evaluation")
+    p.add_argument("--stochastic", action="store_true",
+                   help="sample actions (as training does; the run's evaluations use the mean)")
     args = p.parse_args(argv)
     try:
         first, last = (int(x) for x in args.phases.split("-"))
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
             continue        # running, untrained (check passed) or without its policy
         fresh = evaluate(GaussianMLPPolicy.load(policy_file), cfg["task"], cfg["robot"],
                          np.asarray(rec["alpha_end"]), episodes=args.episodes, seed=args.seed,
-                         deterministic=True).success_rate
+                         deterministic=not args.stochastic).success_rate
         rows.append((rec["success_rate"], fresh))
         print(f"phase {rec['phase']:4d}: recorded {rec['success_rate']:.3f}, fresh {fresh:.3f} "
               f"({rec['train_iters_used']} iterations)", flush=True)
@@ -55,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"no phase in {args.phases} ended by training with its policy file")
     recorded, fresh = np.array(rows).T
     print(f"{len(rows)} phases: recorded mean {recorded.mean():.3f}, fresh mean {fresh.mean():.3f} "
-          f"({args.episodes} episodes each, seed {args.seed}); fresh below the recorded rate in "
+          f"({args.episodes} {'stochastic' if args.stochastic else 'deterministic'} episodes "
+          f"each, seed {args.seed}); fresh below the recorded rate in "
           f"{int((fresh < recorded).sum())} of {len(rows)}")
     return 0
 
