@@ -52,11 +52,11 @@ Evaluation protocol
 -------------------
 An evaluation runs ``eval_episodes`` (24) episodes with the deterministic (mean) policy on one
 robot, each scene drawn from fresh seeds, and reports the fraction of successful episodes
-(success = more than 25 successful steps). ``eval_deterministic = False`` samples the actions
-instead, as training does: NPG improves the stochastic policy, and late in a hand-to-robot
-transfer its mean can get worse while the sampled policy gets better. During training it happens after every
+(success = more than 25 successful steps). During training it happens after every
 ``eval_every``-th iteration of a phase and after any iteration whose stochastic training batch
-already reaches the phase's threshold (``eval_on_batch_success``).
+already reaches the phase's threshold (``eval_on_batch_success``). ``eval_deterministic = False``
+samples the actions instead, as training does: NPG improves the sampled policy, and late in a
+hand-to-robot transfer its mean can get worse while the sampled policy gets better.
 
 Accounting
 ----------
