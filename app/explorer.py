@@ -528,6 +528,8 @@ class Explorer:
                                  f"robots + the base, {episodes} episode(s) each...")
 
     def _sweep_done(self, result: Any, error: BaseException | None) -> None:
+        from herd_core.evaluation import rate_text
+
         ok = self._job_finished("Sweep failed", result is not None, error, self.sweep_md)
         if not ok or result is None:
             return
@@ -537,8 +539,9 @@ class Explorer:
             title=f"success change with one parameter at {result.value:g}")
         worst = np.argsort(change, kind="stable")[:3]
         self.sweep_md.content = (
-            f"base robot: success **{result.base_success:.0%}** ({result.episodes} episodes "
-            "per robot); most harmful: "
+            f"base robot: success **{result.base_success:.0%}** "
+            f"({rate_text(round(result.base_success * result.episodes), result.episodes)}; "
+            f"{result.episodes} episodes per robot); most harmful: "
             + ", ".join(f"{result.names[i]} ({result.success[i]:.0%})" for i in worst))
 
     def _take_step(self) -> None:

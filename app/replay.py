@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from herd_core.evaluation import rate_text
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.tasks import HORIZON, SUCCESS_STEPS
 
@@ -136,6 +137,7 @@ class Replay:
                  flag]
         if self.history:
             marks = "".join("✅" if r.success else "❌" for r in self.history)
-            rate = np.mean([r.success for r in self.history])
-            lines.append(f"last {len(self.history)} episodes: {marks} ({rate:.0%})")
+            wins = sum(r.success for r in self.history)
+            lines.append(f"last {len(self.history)} episodes: {marks} "
+                         f"({wins / len(self.history):.0%}: {rate_text(wins, len(self.history))})")
         return "  \n".join(lines)

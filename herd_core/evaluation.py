@@ -8,13 +8,44 @@ alone, and results do not depend on how episodes are split across workers.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
 from herd_core.env import HerdEnv, make_env
 from herd_core.tasks import HORIZON, SUCCESS_STEPS
+
+
+def wilson_interval(successes: int, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate of ``successes`` out of ``episodes``.
+
+    Success rates here come from 10 to 100 episodes, and a transfer's 24-episode test passes on
+    the first lucky draw: the interval says how far a rate may be from the policy's true one.
+    Wilson's interval keeps its coverage at such sizes and at rates near 0 and 1, where the
+    normal approximation p ± z·√(p(1−p)/n) collapses to a point."""
+    if episodes < 1:
+        raise ValueError("episodes must be at least 1")
+    if not 0 <= successes <= episodes:
+        raise ValueError(f"successes must be in [0, {episodes}], got {successes}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    n, p = episodes, successes / episodes
+    scale = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / scale
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / scale
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == episodes else min(1.0, centre + half)
+    return lo, hi
+
+
+def rate_text(successes: int, episodes: int) -> str:
+    """"8 of 24, 95 % interval 18–53 %": a success count with its Wilson interval."""
+    lo, hi = wilson_interval(successes, episodes)
+    return f"{successes} of {episodes}, 95 % interval {100 * lo:.0f}–{100 * hi:.0f} %"
 
 
 @dataclass(frozen=True)
@@ -25,9 +56,15 @@ class EvalResult:
     returns: np.ndarray         # (episodes,) sparse return
     seeds: np.ndarray
 
+    @property
+    def interval(self) -> tuple[float, float]:
+        """95 % Wilson interval of the success rate (see :func:`wilson_interval`)."""
+        return wilson_interval(int(self.successes.sum()), len(self.successes))
+
     def __str__(self) -> str:
-        return (f"success {self.success_rate:.0%} over {len(self.successes)} episodes "
-                f"(mean success steps {self.success_steps.mean():.1f})")
+        return (f"success {self.success_rate:.0%} "
+                f"({rate_text(int(self.successes.sum()), len(self.successes))}; "
+                f"mean success steps {self.success_steps.mean():.1f})")
 
 
 def run_episode(env: HerdEnv, policy, seed: int, *, deterministic: bool = True,
@@ -88,10 +125,15 @@ class SweepResult:
     def table(self) -> str:
         """The parameters, most harmful first (ties keep the evolution space's order)."""
         order = np.argsort(self.success, kind="stable")
-        lines = [f"base robot: success {self.base_success:.0%} over {self.episodes} episodes; "
+        n = self.episodes
+        base = round(self.base_success * n)
+        lines = [f"base robot: success {self.base_success:.0%} ({rate_text(base, n)}); "
                  f"each row moves one component to {self.value:g}"]
-        lines += [f"  {self.names[i]:24s} {self.success[i]:6.0%}"
-                  f"  ({self.success[i] - self.base_success:+.0%})" for i in order]
+        for i in order:
+            lo, hi = wilson_interval(round(self.success[i] * n), n)
+            lines.append(f"  {self.names[i]:24s} {self.success[i]:6.0%}"
+                         f"  ({self.success[i] - self.base_success:+.0%})"
+                         f"  [{100 * lo:.0f}–{100 * hi:.0f} %]")
         return "\n".join(lines)
 
 

@@ -331,7 +331,7 @@ def test_sweep_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
     assert ex.wait_for_jobs()
     assert ex.job_bar.value == 100.0, ex.sweep_md.content
     assert count_bars(ex.sweep_bars.content) == ex.space.dim
-    assert "base robot: success" in ex.sweep_md.content
+    assert "base robot: success" in ex.sweep_md.content and "95 % interval" in ex.sweep_md.content
     assert not ex.sweep_button.disabled and not ex.jacobian_button.disabled
 
 
@@ -383,6 +383,21 @@ def test_good_policy_replays_and_survives_slider_moves(ex: Explorer, tmp_path: P
     ex.settle()
     assert ex.call(lambda: ex.replay.t) < 20
     ex.deterministic_box.value = True
+
+
+def test_replay_tally_gives_its_interval(ex: Explorer) -> None:
+    from app.replay import EpisodeResult
+
+    def tally() -> str:
+        ex.replay.history.clear()
+        ex.replay.history.extend(EpisodeResult(s, 30 * (s % 2), bool(s % 2), 0.0)
+                                 for s in range(10))
+        text = ex.replay.markdown()
+        ex.replay.history.clear()
+        return text
+
+    # 5 of 10 is Wilson's 0.237-0.763
+    assert "last 10 episodes: ❌✅❌✅❌✅❌✅❌✅ (50%: 5 of 10, 95 % interval 24–76 %)" in ex.call(tally)
 
 
 def test_uploaded_policy_file_is_loaded(ex: Explorer, tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ import pytest
 import herd_core
 from herd_core.assets import dapg_policy_path
 from herd_core.cli import main as cli_main
-from herd_core.evaluation import evaluate, sweep_parameters
+from herd_core.evaluation import evaluate, rate_text, sweep_parameters, wilson_interval
 
 needs_expert = pytest.mark.skipif(
     dapg_policy_path("door") is None,
@@ -32,7 +32,11 @@ def test_sweep_rows_are_the_evaluations_of_their_robots():
         ref = evaluate(policy, "door", "sawyer", alpha, episodes=2, seed=0)
         np.testing.assert_array_equal(res.success_steps[row], ref.success_steps)
     assert res.base_success == 1.0
-    assert res.table().splitlines()[1].split()[0] == "elbow_joint_range"  # most harmful first
+    table = res.table().splitlines()
+    assert table[1].split()[0] == "elbow_joint_range"  # most harmful first
+    # 2 of 2 on the base robot; every row carries its Wilson interval over 2 episodes
+    assert "success 100% (2 of 2, 95 % interval 34–100 %)" in table[0]
+    assert all(row.endswith(("[0–66 %]", "[9–91 %]", "[34–100 %]")) for row in table[1:])
 
 
 @needs_expert
@@ -48,3 +52,25 @@ def test_sweep_cli_json_and_bad_input(tmp_path, capsys):
                            (["--episodes", "0"], "episodes must be")):
         assert cli_main([*args, *extra]) == 2
         assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("successes", "episodes", "expected"), [
+    (81, 263, (0.2553, 0.3662)), (15, 148, (0.0624, 0.1605)), (0, 20, (0.0, 0.1611)),
+    (1, 29, (0.0061, 0.1718)), (10, 10, (0.7225, 1.0)),
+])
+def test_wilson_interval_matches_published_values(successes, episodes, expected):
+    # the first four: Newcombe (1998), Statistics in Medicine 17:857, table II, method 3 (Wilson
+    # score); 10 of 10 mirrors 0 of 10
+    assert wilson_interval(successes, episodes) == pytest.approx(expected, abs=1e-4)
+    lo, hi = wilson_interval(successes, episodes, confidence=0.99)
+    assert lo <= expected[0] and hi >= expected[1]          # wider at higher confidence
+    assert rate_text(16, 24) == "16 of 24, 95 % interval 47–82 %"
+
+
+@pytest.mark.parametrize(("successes", "episodes", "confidence", "message"), [
+    (1, 0, 0.95, "episodes must be at least 1"), (5, 4, 0.95, r"successes must be in \[0, 4\]"),
+    (-1, 4, 0.95, "successes must be in"), (1, 4, 1.0, r"confidence must be in \(0, 1\)"),
+])
+def test_wilson_interval_refuses_bad_counts(successes, episodes, confidence, message):
+    with pytest.raises(ValueError, match=message):
+        wilson_interval(successes, episodes, confidence)

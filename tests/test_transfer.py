@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -509,6 +510,8 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
                          "--alpha", alpha, "--episodes", "1", "--json"]) == 0
         res = json.loads(capsys.readouterr().out)
         assert len(res["successes"]) == 1
+        assert res["interval_95"] == ([0.0, pytest.approx(0.7935, abs=1e-4)] if res["success_rate"] == 0
+                                      else [pytest.approx(0.2065, abs=1e-4), 1.0])
     assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
                      str(dapg_expert), "--alpha", "2", "--episodes", "1"]) == 2
 
@@ -623,7 +626,11 @@ def test_evaluations_follow_eval_deterministic(tmp_path, npz_expert, capsys, det
     assert fake.modes[24] == {deterministic}           # every evaluation, mean or sampled
     assert fake.modes[2] == {False}                     # training batches always sample
     kind = "deterministic" if deterministic else "stochastic"
-    assert f"24 {kind} episodes" in format_status(run_status(tmp_path / "r"))
+    text = format_status(run_status(tmp_path / "r"))
+    assert f"24 {kind} episodes" in text
+    # the last rate with its count and its 95 % interval
+    assert re.search(r"last evaluation: success (\d\.\d{3}) = (\d+) of 24, 95 % interval "
+                     r"\d+–\d+ % \(", text)
     # the CLI flag of the same field; a run without the field in config.json reads True
     assert cli_main(["transfer", "--out", str(tmp_path / "r"), "--resume", "--workers", "0",
                      "--eval-deterministic", str(not deterministic)]) == 2
