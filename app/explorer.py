@@ -349,7 +349,7 @@ class Explorer:
                 stamp = tuple(x for s in stats for x in (s.st_mtime_ns, s.st_size))
                 if seen == (run.path, stamp):
                     continue
-                fresh = load_run(run.path)
+                fresh = load_run(run.path, previous=run)   # parses only new records
             except (OSError, ValueError):
                 continue       # a folder being replaced or removed: try again next time
             seen = (run.path, stamp)

@@ -20,6 +20,13 @@ class RunView:
     phases: tuple[dict[str, Any], ...]
     metrics: tuple[dict[str, Any], ...]
     result: dict[str, Any] | None
+    # where the parsed records end in metrics.jsonl, and the bytes just before: a later
+    # load_run(previous=...) parses only what follows, if those bytes are still there
+    metrics_end: int = 0
+    metrics_tail: bytes = b""
+    # (name, inode, mtime, size) of each phase file: one that did not change is not re-read
+    # (phase files are replaced atomically, so a rewrite has a new inode)
+    phase_stamps: tuple[tuple[str, int, int, int], ...] = ()
 
     # -- phases --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -124,13 +131,50 @@ class RunView:
         return ", ".join(p for p in parts if p)
 
 
-def load_run(path: str | Path) -> RunView:
-    """Read a run folder without writing to it (a run may still be going on)."""
+def load_run(path: str | Path, previous: RunView | None = None) -> RunView:
+    """Read a run folder without writing to it (a run may still be going on).
+
+    With ``previous`` (an earlier load of the same folder) only the metrics records appended
+    since are parsed, unless the file no longer holds what ``previous`` read (a resume cuts
+    metrics.jsonl back to its last checkpoint and writes new records); then all are. Phase
+    files are re-read only when they changed."""
     from herd_core.runs import RunDir, read_json
 
     run = RunDir.read_only(Path(path).expanduser())
+    prev = previous if previous is not None and previous.path == run.path else None
     result_path = run.path / "result.json"
-    metrics = run.metrics() if run.metrics_path.is_file() else []
-    return RunView(path=run.path, config=run.config(), phases=tuple(run.phases()),
-                   metrics=tuple(metrics),
+    metrics: tuple[dict[str, Any], ...] = ()
+    end, tail = 0, b""
+    if run.metrics_path.is_file():
+        start = 0
+        if prev is not None and prev.metrics_end and _holds(run.metrics_path, prev.metrics_end,
+                                                             prev.metrics_tail):
+            metrics, start = prev.metrics, prev.metrics_end
+        new, end = run.metrics_from(start)
+        metrics += tuple(new)
+        tail = _bytes_before(run.metrics_path, end)
+    # a DEPS phase file holds its 73 perturbations: hundreds of them are megabytes of JSON
+    known = dict(zip(prev.phase_stamps, prev.phases, strict=True)) if prev is not None else {}
+    phases, stamps = [], []
+    for file in run.phase_files():
+        st = file.stat()
+        stamp = (file.name, st.st_ino, st.st_mtime_ns, st.st_size)
+        phases.append(known[stamp] if stamp in known else read_json(file))
+        stamps.append(stamp)
+    return RunView(path=run.path, config=run.config(), phases=tuple(phases),
+                   metrics=metrics, metrics_end=end, metrics_tail=tail, phase_stamps=tuple(stamps),
                    result=read_json(result_path) if result_path.is_file() else None)
+
+
+_TAIL_BYTES = 256   # part of the last record, its wall time included: differs after a resume
+
+
+def _bytes_before(path: Path, end: int) -> bytes:
+    with open(path, "rb") as f:
+        f.seek(max(0, end - _TAIL_BYTES))
+        return f.read(min(end, _TAIL_BYTES))
+
+
+def _holds(path: Path, end: int, tail: bytes) -> bool:
+    """Whether ``path`` still has ``tail`` just before byte ``end``."""
+    return path.stat().st_size >= end and _bytes_before(path, end) == tail

@@ -246,13 +246,21 @@ class RunDir:
 
     def metrics(self) -> list[dict[str, Any]]:
         """Every complete record (a torn last line, from a kill mid-write, is skipped)."""
+        return self.metrics_from(0)[0]
+
+    def metrics_from(self, offset: int) -> tuple[list[dict[str, Any]], int]:
+        """The complete records from byte ``offset`` on (a line start) and the byte offset just
+        past the last of them: a reader that follows a live run parses only what is new (a
+        long run's metrics.jsonl reaches tens of MB, seconds of parsing)."""
         out = []
         with open(self.metrics_path, "rb") as f:
+            f.seek(offset)
             for raw in f:
                 if not raw.endswith(b"\n"):
                     break
                 out.append(json.loads(raw))
-        return out
+                offset += len(raw)
+        return out, offset
 
     # phases
     def write_phase(self, index: int, record: Mapping[str, Any],
@@ -261,8 +269,12 @@ class RunDir:
         if policy is not None:
             atomic_save_policy(self.phases_dir / f"{index:04d}.npz", policy)
 
+    def phase_files(self) -> list[Path]:
+        """The phase records' files, in phase order."""
+        return sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].json"))
+
     def phases(self) -> list[dict[str, Any]]:
-        return [read_json(p) for p in sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].json"))]
+        return [read_json(p) for p in self.phase_files()]
 
     # checkpoints
     def save_checkpoint(self, step: int, state: Mapping[str, Any], policy: GaussianMLPPolicy,

@@ -551,6 +551,46 @@ def _write_run(path: Path, dim: int, obs_dim: int, act_dim: int) -> None:
         alpha = _add_phase(path, phase, alpha, obs_dim, act_dim)
 
 
+def test_following_a_run_parses_only_what_changed(tmp_path: Path) -> None:
+    from app.runview import load_run
+    from herd_core.runs import RunDir
+
+    path = tmp_path / "run"
+    _write_run(path, 4, 3, 2)
+    first = load_run(path)
+    end = _add_phase(path, 3, first.phase_alpha(2), 3, 2)
+    with open(path / "metrics.jsonl", "ab") as f:
+        f.write(b'{"step": 4, "kind": "tra')            # a record still being written
+    second = load_run(path, previous=first)
+    fresh = load_run(path)
+    assert second.metrics == fresh.metrics and second.phases == fresh.phases
+    assert [m["step"] for m in second.metrics] == [0, 1, 2, 3]     # the torn line waits
+    assert second.metrics[0] is first.metrics[0]                  # not parsed again
+    assert second.phases[0] is first.phases[0] and second.phases[3] is not None
+    np.testing.assert_allclose(second.phase_alpha(3), end)
+    # a resume cuts metrics.jsonl back to its checkpoint and writes records anew, and may
+    # rewrite a phase file: what the earlier load read is gone, so it reads them again
+    run = RunDir(path)
+    run.truncate_metrics(len(b"".join((path / "metrics.jsonl").read_bytes().splitlines(True)[:2])))
+    run.append_metric({"step": 2, "kind": "train", "phase": 2, "success_rate": 0.25,
+                       "sim_episodes": 999})
+    run.append_metric({"step": 3, "kind": "train", "phase": 3, "success_rate": 0.35,
+                       "sim_episodes": 1999})
+    run.append_metric({"step": 4, "kind": "train", "phase": 3, "success_rate": 0.45,
+                       "sim_episodes": 2999})
+    assert (path / "metrics.jsonl").stat().st_size > second.metrics_end   # longer, not equal
+    rec = second.phases[3] | {"success_rate": 0.1}
+    run.write_phase(3, rec)
+    third = load_run(path, previous=second)
+    assert third.metrics == load_run(path).metrics
+    assert [m["sim_episodes"] for m in third.metrics] == [40, 80, 999, 1999, 2999]
+    assert third.phases[3]["success_rate"] == 0.1 and third.phases[0] is second.phases[0]
+    # another folder's earlier load is not reused
+    other = tmp_path / "other"
+    _write_run(other, 4, 3, 2)
+    assert load_run(other, previous=third).metrics == load_run(other).metrics
+
+
 def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Path) -> None:
     _write_run(tmp_path / "run", ex.space.dim, ex.replay.obs_dim, ex.replay.act_dim)
     ex.run_path.value = str(tmp_path / "nowhere")
