@@ -118,6 +118,13 @@ class RunView:
                 f"{c.get('robot', '?')}, {len(self.phases)} phases, {episodes} episodes, "
                 f"{iters} NPG iterations, {status}")
 
+    def _count(self, rate: float) -> str:
+        """" (16 of 24, 95 % interval 47–82 %)" for a rate of the run's evaluations."""
+        from herd_core.evaluation import rate_text
+
+        n = self.config.get("eval_episodes")
+        return f" ({rate_text(round(rate * n), n)})" if isinstance(n, int) and n > 0 else ""
+
     def phase_markdown(self, i: int) -> str:
         rec = self.phases[i]
         a = self.phase_alpha(i)
@@ -126,7 +133,7 @@ class RunView:
                  "skipped (the policy already passed the check)" if rec.get("skipped") else
                  f"{rec.get('train_iters_used', '?')} iterations",
                  f"{rec.get('sim_episodes_used', '?')} episodes",
-                 f"success {rate:.0%}" if isinstance(rate, int | float) else "",
+                 f"success {rate:.0%}{self._count(rate)}" if isinstance(rate, int | float) else "",
                  "policy saved" if self.phase_policy(i) else "no policy file"]
         return ", ".join(p for p in parts if p)
 

@@ -545,7 +545,8 @@ def _add_phase(path: Path, phase: int, alpha: np.ndarray, obs_dim: int,
 def _write_run(path: Path, dim: int, obs_dim: int, act_dim: int) -> None:
     from herd_core.runs import RunDir
 
-    RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": dim})
+    RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": dim,
+                         "eval_episodes": 10})
     alpha = np.zeros(dim)
     for phase in range(3):
         alpha = _add_phase(path, phase, alpha, obs_dim, act_dim)
@@ -621,6 +622,7 @@ def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Pa
     ex.settle()
     np.testing.assert_allclose(ex.env.alpha, ex.run.phase_alpha(1))
     assert "phase 1" in ex.replay.label and count_bars(ex.phase_bars.content) == ex.space.dim
+    assert "success 70% (7 of 10, 95 % interval 40–89 %)" in ex.phase_md.content
     ex.source_button.value = True
     ex.settle()
     ex.snap_button.value = True
