@@ -34,11 +34,12 @@ class RunView:
 
     def phase_alpha(self, i: int) -> np.ndarray:
         """The robot of phase ``i``: where it ended (or its target while still training)."""
-        rec = self.phases[i]
-        for key in ("alpha_end", "target", "alpha_start"):
-            if rec.get(key) is not None:
-                return np.asarray(rec[key], dtype=np.float64)
-        raise ValueError(f"phase {i} of {self.path} records no α")
+        from herd_core.runs import phase_robot
+
+        try:
+            return phase_robot(self.phases[i])
+        except ValueError as e:
+            raise ValueError(f"{self.path}: {e}") from None
 
     def phase_jacobian(self, i: int) -> np.ndarray | None:
         j = self.phases[i].get("J")

@@ -197,13 +197,21 @@ def _transfer_run(args: argparse.Namespace) -> int:
 
 # -- eval ---------------------------------------------------------------------------------------
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True,
-                   help="door | hammer | relocate | ycb:<object>@<retarget.npz>")
-    p.add_argument("--robot", required=True,
-                   help="sawyer | jaco (an assembly at --alpha) | adroit (the hand alone)")
-    p.add_argument("--policy", type=Path, required=True, help="DAPG pickle or herd .npz")
-    p.add_argument("--alpha", default="0",
-                   help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file")
+    p.add_argument("--task", help="door | hammer | relocate | ycb:<object>@<retarget.npz> "
+                   "(required unless --run)")
+    p.add_argument("--robot", help="sawyer | jaco (an assembly at --alpha) | adroit (the hand "
+                   "alone) (required unless --run)")
+    p.add_argument("--policy", type=Path,
+                   help="DAPG pickle or herd .npz (required unless --run)")
+    p.add_argument("--alpha",
+                   help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file "
+                   "(default 0, or with --run the run's robot)")
+    p.add_argument("--run", type=Path,
+                   help="a transfer run folder (may be running): its task and robot, its newest "
+                   "policy (the last checkpoint, or policy.npz once finished) on the robot it "
+                   "is at (the phase's target while it trains, F(1) once finished)")
+    p.add_argument("--phase", type=int,
+                   help="with --run: the policy that finished this phase, on that phase's robot")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stochastic", action="store_true", help="sample actions (default: mean)")
@@ -249,12 +257,23 @@ def _eval_run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise CLIError("--episodes must be at least 1")
     try:
-        policy = load_policy(args.policy)
-        alpha = parse_alpha(args.alpha, alpha_dim(args.task, args.robot))
-        result = evaluate(policy, args.task, args.robot, alpha, episodes=args.episodes,
+        if args.run is not None:
+            task, robot, policy, alpha, what = _run_subject(args)
+        else:
+            missing = [f"--{k}" for k in ("task", "robot", "policy") if getattr(args, k) is None]
+            if missing:
+                raise CLIError(f"{', '.join(missing)} required (or --run DIR)")
+            if args.phase is not None:
+                raise CLIError("--phase needs --run")
+            task, robot, policy = args.task, args.robot, load_policy(args.policy)
+            alpha = parse_alpha(args.alpha or "0", alpha_dim(task, robot))
+            what = ""
+        result = evaluate(policy, task, robot, alpha, episodes=args.episodes,
                           seed=args.seed, deterministic=not args.stochastic)
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
+    if what and not args.json:
+        print(what)
     if args.json:
         print(json.dumps({"success_rate": result.success_rate,
                           "interval_95": list(result.interval),
@@ -264,6 +283,56 @@ def _eval_run(args: argparse.Namespace) -> int:
     else:
         print(result)
     return 0
+
+
+def _run_subject(args: argparse.Namespace) -> tuple[str, str, Any, Any, str]:
+    """(task, robot, policy, α, what) of ``herd eval --run``; --task/--robot must agree with
+    the run, --policy and --alpha replace the run's own."""
+    import numpy as np
+
+    from herd_core.runs import RunDir, phase_robot, read_json
+    from herd_core.transfer import load_policy
+
+    run = RunDir.read_only(args.run)
+    cfg = run.config()
+    if "alpha_dim" not in cfg:
+        raise CLIError(f"{run.path} is not a transfer run (no evolution α)")
+    task, robot = str(cfg.get("task")), str(cfg.get("robot"))
+    for key, value in (("task", task), ("robot", robot)):
+        if getattr(args, key) not in (None, value):
+            raise CLIError(f"--{key} {getattr(args, key)}: the run is {task} on {robot}")
+    dim = int(cfg["alpha_dim"])
+    if args.phase is not None:
+        file = run.phases_dir / f"{args.phase:04d}.json"
+        if not file.is_file():
+            count = len(run.phase_files())
+            raise CLIError(f"{run.path} has no phase {args.phase} (phases 0 to {count - 1})")
+        robot_alpha, where = phase_robot(read_json(file)), f"phase {args.phase}'s robot"
+        policy_file = run.phases_dir / f"{args.phase:04d}.npz"
+        if args.policy is None and not policy_file.is_file():
+            raise CLIError(f"phase {args.phase} saved no policy (it trained nothing); give "
+                           "--policy")
+        policy = load_policy(args.policy or policy_file)
+        source = str(args.policy or f"the policy that finished phase {args.phase}")
+    else:
+        finished = (run.path / "result.json").is_file()
+        files = run.phase_files()
+        if finished or cfg.get("method") == "scratch":
+            robot_alpha, where = np.ones(dim), "the target F(1)"
+        elif files:
+            robot_alpha = phase_robot(read_json(files[-1]))
+            where = f"phase {int(files[-1].stem)}'s robot"
+        else:
+            robot_alpha, where = np.zeros(dim), "the source F(0)"
+        if args.policy is not None:
+            policy, source = load_policy(args.policy), str(args.policy)
+        else:
+            policy, source = run.latest_policy()
+    if args.alpha is not None:
+        robot_alpha, where = parse_alpha(args.alpha, dim), f"α = {args.alpha}"
+    progress = float(np.linalg.norm(robot_alpha) / np.sqrt(dim))
+    what = f"{run.path}: {source} on {where} (‖α‖/‖1‖ {progress:.3f})"
+    return task, robot, policy, robot_alpha, what
 
 
 # -- sweep --------------------------------------------------------------------------------------

@@ -302,9 +302,41 @@ class RunDir:
         baseline = load_npz(self.checkpoint_dir / state["baseline"])
         return state, policy, baseline
 
+    def latest_policy(self) -> tuple[GaussianMLPPolicy, str]:
+        """The run's newest policy and what it is: the final ``policy.npz`` of a finished run,
+        else the last checkpoint's. Safe beside a live transfer, which replaces state.json and
+        then deletes the checkpoint it superseded: a file gone between the two reads is read
+        again from the new state.json."""
+        final = self.path / "policy.npz"
+        if (self.path / "result.json").is_file() and final.is_file():
+            return GaussianMLPPolicy.load(final), "the final policy (policy.npz)"
+        for _ in range(5):
+            if not self.state_path.is_file():
+                raise FileNotFoundError(f"{self.path} has no checkpoint yet")
+            state = read_json(self.state_path)
+            file = self.checkpoint_dir / state["policy"]
+            try:
+                policy = GaussianMLPPolicy.load(file)
+            except ValueError:
+                if file.exists():
+                    raise           # there and unreadable: not a race
+                time.sleep(0.2)
+                continue
+            return policy, (f"the last checkpoint ({state['policy']}, after "
+                            f"{state.get('train_iters')} NPG iterations)")
+        raise FileNotFoundError(f"{self.checkpoint_dir}: the checkpoint kept changing; try again")
+
     def write_result(self, result: Mapping[str, Any], policy: GaussianMLPPolicy) -> None:
         atomic_save_policy(self.path / "policy.npz", policy)
         atomic_write_json(self.path / "result.json", dict(result))
+
+
+def phase_robot(record: Mapping[str, Any]) -> np.ndarray:
+    """The robot of a phase record: where it ended, or its target while it is still training."""
+    for key in ("alpha_end", "target", "alpha_start"):
+        if record.get(key) is not None:
+            return np.asarray(record[key], dtype=np.float64)
+    raise ValueError(f"phase {record.get('phase', '?')} records no α")
 
 
 def rng_state(rng: np.random.Generator) -> dict[str, Any]:

@@ -165,6 +165,7 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     assert GaussianMLPPolicy.load(tmp_path / "r" / "policy.npz").obs_dim == OBS
     st = run_status(tmp_path / "r")
     assert st.state == "finished" and st.pid is None and st.phases_done == res.phases
+    assert RunDir(tmp_path / "r").latest_policy()[1] == "the final policy (policy.npz)"
     assert st.last == metrics[-1] and st.result is not None
     text = format_status(st)
     assert "deps on door / sawyer, seed 0: finished (α = 1, success" in text
@@ -514,6 +515,39 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
                                       else [pytest.approx(0.2065, abs=1e-4), 1.0])
     assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
                      str(dapg_expert), "--alpha", "2", "--episodes", "1"]) == 2
+    capsys.readouterr()
+    # herd eval --run: the newest checkpoint on the robot the run trains on, as if given by hand
+    run = RunDir(out)
+    state = json.loads(run.state_path.read_text())
+    target = tmp_path / "target.npy"
+    np.save(target, np.asarray(run.phases()[-1]["target"]))
+    assert cli_main(["eval", "--run", str(out), "--episodes", "2", "--seed", "5"]) == 0
+    text = capsys.readouterr().out
+    assert f"the last checkpoint ({state['policy']}, after 3 NPG iterations) on phase 0's robot" in text
+    assert cli_main(["eval", "--run", str(out), "--episodes", "2", "--seed", "5", "--json"]) == 0
+    by_run = json.loads(capsys.readouterr().out)
+    assert cli_main(["eval", "--task", "door", "--robot", "sawyer", "--policy",
+                     str(run.checkpoint_dir / state["policy"]), "--alpha", str(target),
+                     "--episodes", "2", "--seed", "5", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == by_run
+    assert cli_main(["eval", "--run", str(out), "--alpha", "0.5", "--policy", str(dapg_expert),
+                     "--episodes", "1"]) == 0
+    assert f"{dapg_expert} on α = 0.5 (‖α‖/‖1‖ 0.500)" in capsys.readouterr().out
+    for extra, message in ((["--phase", "0"], "phase 0 saved no policy"),
+                           (["--phase", "7"], "has no phase 7 (phases 0 to 0)"),
+                           (["--robot", "jaco"], "--robot jaco: the run is door on sawyer"),
+                           (["--alpha", "-1"], "alpha must be")):
+        assert cli_main(["eval", "--run", str(out), "--episodes", "1", *extra]) == 2
+        assert message in capsys.readouterr().err
+    for args, message in ((["--task", "door", "--robot", "sawyer"], "--policy required"),
+                          (["--task", "door", "--robot", "sawyer", "--policy", str(dapg_expert),
+                            "--phase", "0"], "--phase needs --run")):
+        assert cli_main(["eval", *args]) == 2
+        assert message in capsys.readouterr().err
+    # a checkpoint file gone for good (not just replaced by a newer one) is said so
+    run.state_path.write_text(json.dumps({**state, "policy": "policy-9999999.npz"}))
+    with pytest.raises(FileNotFoundError, match="the checkpoint kept changing"):
+        run.latest_policy()
 
 
 def test_progress_milestones_are_the_first_records_past_each_value():
