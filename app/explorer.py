@@ -607,10 +607,16 @@ class Explorer:
         label = f"trained {trainer.iterations} its (mean α {alpha.mean():.2f})"
         self.replay.set_policy(trainer.policy, label)
         self.policy_md.content = f"replaying **{label}**"
+        from herd_core.evaluation import rate_text
+
         last = self._curve[-1] if self._curve else None
-        self.train_md.content = (f"done: {trainer.iterations} iterations in total"
-                                 + (f", last evaluation {last.eval_success:.0%}" if last else "")
-                                 + "; the replay now runs the trained policy")
+        ev = ""
+        if last is not None:
+            n = last.eval_episodes
+            ev = (f", last evaluation {last.eval_success:.0%}"
+                  + (f" ({rate_text(round(last.eval_success * n), n)})" if n else ""))
+        self.train_md.content = (f"done: {trainer.iterations} iterations in total{ev}"
+                                 "; the replay now runs the trained policy")
 
     # -- GUI ---------------------------------------------------------------------------------
     def _build_gui(self) -> None:

@@ -166,6 +166,7 @@ class IterationStats:
     eval_success: float
     batch_return: float
     episodes: int
+    eval_episodes: int = 0
 
 
 class Trainer:
@@ -212,4 +213,5 @@ class Trainer:
         return IterationStats(iteration=self.iterations, batch_success=batch.success_rate,
                               eval_success=ev.success_rate,
                               batch_return=float(batch.returns.mean()),
-                              episodes=batch.episodes + ev.episodes)
+                              episodes=batch.episodes + ev.episodes,
+                              eval_episodes=ev.episodes)

@@ -7,6 +7,7 @@ episodes a few steps long, so that a Jacobian or a training iteration takes abou
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Iterator
@@ -654,6 +655,9 @@ def test_train_k_iterations_draws_the_success_curve(ex: Explorer) -> None:
     ex.train_button.value = True
     assert ex.wait_for_jobs(timeout=180.0)
     assert "done: 2 iterations" in ex.train_md.content, ex.train_md.content
+    n = ex.config.train.eval_episodes
+    assert re.search(rf"last evaluation \d+% \(\d+ of {n}, 95 % interval \d+–\d+ %\)",
+                     ex.train_md.content), ex.train_md.content
     x = ex.success_plot.data[0]
     assert list(x) == [1.0, 2.0]
     assert "trained 2 its" in ex.replay.label
