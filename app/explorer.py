@@ -528,7 +528,7 @@ class Explorer:
                                  f"robots + the base, {episodes} episode(s) each...")
 
     def _sweep_done(self, result: Any, error: BaseException | None) -> None:
-        from herd_core.evaluation import rate_text
+        from herd_core.evaluation import logged_rate_text
 
         ok = self._job_finished("Sweep failed", result is not None, error, self.sweep_md)
         if not ok or result is None:
@@ -540,7 +540,7 @@ class Explorer:
         worst = np.argsort(change, kind="stable")[:3]
         self.sweep_md.content = (
             f"base robot: success **{result.base_success:.0%}** "
-            f"({rate_text(round(result.base_success * result.episodes), result.episodes)}; "
+            f"({logged_rate_text(result.base_success, result.episodes)}; "
             f"{result.episodes} episodes per robot); most harmful: "
             + ", ".join(f"{result.names[i]} ({result.success[i]:.0%})" for i in worst))
 
@@ -607,14 +607,13 @@ class Explorer:
         label = f"trained {trainer.iterations} its (mean α {alpha.mean():.2f})"
         self.replay.set_policy(trainer.policy, label)
         self.policy_md.content = f"replaying **{label}**"
-        from herd_core.evaluation import rate_text
+        from herd_core.evaluation import logged_rate_text
 
         last = self._curve[-1] if self._curve else None
         ev = ""
         if last is not None:
-            n = last.eval_episodes
-            ev = (f", last evaluation {last.eval_success:.0%}"
-                  + (f" ({rate_text(round(last.eval_success * n), n)})" if n else ""))
+            count = logged_rate_text(last.eval_success, last.eval_episodes)
+            ev = f", last evaluation {last.eval_success:.0%}" + (f" ({count})" if count else "")
         self.train_md.content = (f"done: {trainer.iterations} iterations in total{ev}"
                                  "; the replay now runs the trained policy")
 

@@ -121,10 +121,10 @@ class RunView:
 
     def _count(self, rate: float) -> str:
         """" (16 of 24, 95 % interval 47–82 %)" for a rate of the run's evaluations."""
-        from herd_core.evaluation import rate_text
+        from herd_core.evaluation import logged_rate_text
 
-        n = self.config.get("eval_episodes")
-        return f" ({rate_text(round(rate * n), n)})" if isinstance(n, int) and n > 0 else ""
+        count = logged_rate_text(rate, self.config.get("eval_episodes"))
+        return f" ({count})" if count else ""
 
     def phase_markdown(self, i: int) -> str:
         rec = self.phases[i]

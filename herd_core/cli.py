@@ -515,18 +515,10 @@ def lagging_parameters(names, alpha, count: int = 3, gap: float = 0.05
     return [(names[i], float(a[i])) for i in order if a[i] <= a.mean() - gap]
 
 
-def _rate_interval(rate: float, episodes) -> str:
-    """" = 8 of 24, 95 % interval …" for a logged rate over ``episodes`` (nothing when unknown):
-    a 24-episode pass of q = 0.667 is compatible with a policy that succeeds half the time."""
-    from herd_core.evaluation import rate_text
-
-    if not isinstance(episodes, int) or episodes < 1:
-        return ""
-    return f" = {rate_text(round(rate * episodes), episodes)}"
-
-
 def _count_lines(st, lines: list[str], transfer: bool) -> None:
     import numpy as np
+
+    from herd_core.evaluation import logged_rate_text
 
     c, last = st.config, st.last
     ev = st.last_evaluation
@@ -534,10 +526,10 @@ def _count_lines(st, lines: list[str], transfer: bool) -> None:
         kind = "deterministic" if c.get("eval_deterministic", True) else "stochastic"
         how = (f"{c.get('eval_episodes')} {kind} episodes; q = {c.get('q')}" if transfer
                else kind)
-        rate = ev["success_rate"]
-        lines.append(f"  last evaluation: success {rate:.3f}"
-                     f"{_rate_interval(rate, c.get('eval_episodes') if transfer else None)}"
-                     f" ({ev['kind']}, {how})")
+        # a 24-episode pass of q = 0.667 is compatible with a policy that succeeds half the time
+        count = logged_rate_text(ev["success_rate"], c.get("eval_episodes") if transfer else None)
+        lines.append(f"  last evaluation: success {ev['success_rate']:.3f}"
+                     f"{f' = {count}' if count else ''} ({ev['kind']}, {how})")
     lines.append(f"  {last['train_iters']:,} NPG iterations, {last['sim_episodes']:,} simulation "
                  f"episodes ({last.get('evaluations', 0):,} evaluations), "
                  f"{last['env_steps']:,} env steps, {_duration(float(last['wall_time']))} of run time")

@@ -48,6 +48,14 @@ def rate_text(successes: int, episodes: int) -> str:
     return f"{successes} of {episodes}, 95 % interval {100 * lo:.0f}–{100 * hi:.0f} %"
 
 
+def logged_rate_text(rate: float, episodes) -> str:
+    """:func:`rate_text` of a rate that was logged as a fraction of ``episodes``; "" when the
+    number of episodes is not known (older run folders)."""
+    if not isinstance(episodes, int) or episodes < 1:
+        return ""
+    return rate_text(round(rate * episodes), episodes)
+
+
 @dataclass(frozen=True)
 class EvalResult:
     success_rate: float
@@ -126,8 +134,8 @@ class SweepResult:
         """The parameters, most harmful first (ties keep the evolution space's order)."""
         order = np.argsort(self.success, kind="stable")
         n = self.episodes
-        base = round(self.base_success * n)
-        lines = [f"base robot: success {self.base_success:.0%} ({rate_text(base, n)}); "
+        lines = [f"base robot: success {self.base_success:.0%} "
+                 f"({logged_rate_text(self.base_success, n)}); "
                  f"each row moves one component to {self.value:g}"]
         for i in order:
             lo, hi = wilson_interval(round(self.success[i] * n), n)
