@@ -33,6 +33,7 @@ import numpy as np
 import viser
 from viser import uplot
 
+from app.camera import aim_initial_camera
 from app.jobs import JobRunner
 from app.morph import MeshMorph, collision_standins, rigid_mesh_geoms, summarize
 from app.plots import signed_bars
@@ -99,7 +100,7 @@ class Explorer:
         self.viewer = Viewer(model, self.env.data, server, step_fn=self._step,
                              reset_fn=self._reset, config=cfg.viewer, scene=self.scene,
                              owns_server=owns_server)
-        self._aim_camera()
+        aim_initial_camera(self.server, self.env)
         self.jobs = JobRunner()
         self._sampler: Any = None  # job thread only
         self._trainer: Trainer | None = None
@@ -778,18 +779,6 @@ class Explorer:
                 self._load_policy(path, label=name)
 
         self._enqueue(load)
-
-    def _aim_camera(self) -> None:
-        """Look at the hand from the front-right: the part of the scene that evolves."""
-        data = self.env.data
-        try:
-            target = np.asarray(data.xpos[self.env.model.body("palm").id], dtype=np.float64)
-        except KeyError:
-            return  # not an ADROIT assembly: keep the viewer's whole-model view
-        # From the side and above, away from the arm's base, which would fill the view.
-        self.server.initial_camera.look_at = tuple(target)
-        self.server.initial_camera.position = tuple(target + np.array([0.4, 0.12, 0.22]))
-
 
 def serve_explorer(config: ExplorerConfig | None = None, *, host: str = "127.0.0.1",
                    port: int = 8080) -> Explorer:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from app.camera import aim_initial_camera
 from app.morph import MeshMorph, collision_standins, rigid_mesh_geoms, summarize
 from app.scene import MujocoScene, SceneConfig
 
@@ -39,13 +40,6 @@ class Recording:
     html_path: Path | None
     frames: int
     duration: float
-
-
-def _camera(server: viser.ViserServer, env) -> np.ndarray:
-    palm = np.asarray(env.data.xpos[env.model.body("palm").id], dtype=np.float64)
-    server.initial_camera.look_at = tuple(palm)
-    server.initial_camera.position = tuple(palm + np.array([0.4, 0.12, 0.22]))
-    return palm
 
 
 def _alpha_text(space, alpha: np.ndarray) -> str:
@@ -117,9 +111,9 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
                             exclude=collision_standins(model),
                             rigid_meshes=rigid_mesh_geoms(model, env.space,
                                                           morph.scaled_geoms))
-        palm = _camera(server, env)
-        label = server.scene.add_label("/caption", "", position=tuple(palm + [0.0, 0.0, 0.18]),
-                                       font_screen_scale=1.2)
+        look_at = aim_initial_camera(server, env)
+        label = server.scene.add_label("/caption", "", position=tuple(look_at + [0.0, 0.0, 0.25]),
+                                       font_screen_scale=1.2, anchor="bottom-center")
 
         def show(text: str) -> None:
             scene.update(data)

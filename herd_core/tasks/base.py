@@ -129,3 +129,8 @@ class Task(ABC):
 
     def palm_pos(self, data: mujoco.MjData) -> np.ndarray:
         return data.site_xpos[self.grasp_site]
+
+    def focus_pos(self, data: mujoco.MjData) -> np.ndarray:
+        """Where the task happens (the handle, the object, the nail): with the palm, what a
+        view of an episode must show. Default: the palm."""
+        return self.palm_pos(data)

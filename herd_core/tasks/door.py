@@ -37,6 +37,9 @@ class DoorTask(Task):
     def read_scene(self, model):
         return {"door_body_pos": model.body_pos[self.frame_body].copy()}
 
+    def focus_pos(self, data):
+        return data.site_xpos[self.handle_site]
+
     def observe(self, model, data, hand_q):
         hinge = data.qpos[self.hinge_adr]
         palm = data.site_xpos[self.grasp_site]

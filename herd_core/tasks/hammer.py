@@ -56,6 +56,9 @@ class HammerTask(Task):
     def read_scene(self, model):
         return {"board_pos": model.body_pos[self.board_body].copy()}
 
+    def focus_pos(self, data):
+        return data.site_xpos[self.target_site]   # the nail
+
     def observe(self, model, data, hand_q):
         return np.concatenate([
             hand_q, [data.qpos[self.nail_adr]],

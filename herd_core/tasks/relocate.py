@@ -40,6 +40,9 @@ class RelocateTask(Task):
         return {"obj_pos": model.body_pos[self.obj_body].copy(),
                 "target_pos": model.site_pos[self.target_site].copy()}
 
+    def focus_pos(self, data):
+        return data.xpos[self.obj_body]
+
     def observe(self, model, data, hand_q):
         obj = data.xpos[self.obj_body]
         palm = data.site_xpos[self.grasp_site]
