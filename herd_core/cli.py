@@ -116,7 +116,7 @@ def _transfer_config(args: argparse.Namespace):
     if args.resume and (args.out / "config.json").is_file():
         # The run's own settings are the base; flags given now must agree with them
         # (transfer.run refuses any change other than the runtime fields).
-        saved = RunDir.open(args.out).config()
+        saved = RunDir.read_only(args.out).config()
         saved.pop("alpha_dim", None)
         asked = {"task": args.task, "robot": args.robot, "method": args.method}
         wrong = [f"{k}: run has {saved.get(k)!r}, asked for {v!r}" for k, v in asked.items()
@@ -286,8 +286,9 @@ def _eval_run(args: argparse.Namespace) -> int:
 
 
 def _run_subject(args: argparse.Namespace) -> tuple[str, str, Any, Any, str]:
-    """(task, robot, policy, α, what) of ``herd eval --run``; --task/--robot must agree with
-    the run, --policy and --alpha replace the run's own."""
+    """(task, robot, policy, α, what) of ``herd eval --run`` (and of ``herd sweep --run``, α
+    its base); --task/--robot must agree with the run, --policy and --alpha replace the run's
+    own."""
     import numpy as np
 
     from herd_core.runs import RunDir, phase_robot, read_json
@@ -337,13 +338,21 @@ def _run_subject(args: argparse.Namespace) -> tuple[str, str, Any, Any, str]:
 
 # -- sweep --------------------------------------------------------------------------------------
 def _sweep_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, help="door | hammer | relocate | ycb:<object>...")
-    p.add_argument("--robot", required=True, help="sawyer | jaco")
-    p.add_argument("--policy", type=Path, required=True, help="DAPG pickle or herd .npz")
-    p.add_argument("--base", default="0",
-                   help="the base robot: a number a (α = a·1) or a .json/.npy file (default 0)")
-    p.add_argument("--value", type=float, default=0.3,
-                   help="what each moved component is set to (default 0.3)")
+    p.add_argument("--task", help="door | hammer | relocate | ycb:<object>... (required unless "
+                   "--run)")
+    p.add_argument("--robot", help="sawyer | jaco (required unless --run)")
+    p.add_argument("--policy", type=Path, help="DAPG pickle or herd .npz (required unless --run)")
+    p.add_argument("--base",
+                   help="the base robot: a number a (α = a·1) or a .json/.npy file (default 0, "
+                   "or with --run the run's robot)")
+    p.add_argument("--value", type=float,
+                   help="what each moved component is set to (default 0.3; with --run 1: which "
+                   "parameters, taken alone to the target, the run's policy cannot yet carry)")
+    p.add_argument("--run", type=Path,
+                   help="a transfer run folder (may be running): its task, robot, newest policy "
+                   "and robot, as for herd eval --run")
+    p.add_argument("--phase", type=int,
+                   help="with --run: the policy that finished this phase, on that phase's robot")
     p.add_argument("--parameters", default="",
                    help="comma-separated parameter names (default: all of the robot's)")
     p.add_argument("--episodes", type=int, default=10, help="per robot (default 10)")
@@ -357,10 +366,23 @@ def _sweep_run(args: argparse.Namespace) -> int:
     from herd_core.transfer import alpha_dim, load_policy
 
     names = [n.strip() for n in args.parameters.split(",") if n.strip()] or None
+    what = ""
     try:
-        policy = load_policy(args.policy)
-        base = parse_alpha(args.base, alpha_dim(args.task, args.robot))
-        result = sweep_parameters(policy, args.task, args.robot, base, args.value,
+        if args.run is not None:
+            # the run's subject, as herd eval --run takes it; --base plays --alpha's part
+            task, robot, policy, base, what = _run_subject(
+                argparse.Namespace(**{**vars(args), "alpha": args.base}))
+            value = 1.0 if args.value is None else args.value
+        else:
+            missing = [f"--{k}" for k in ("task", "robot", "policy") if getattr(args, k) is None]
+            if missing:
+                raise CLIError(f"{', '.join(missing)} required (or --run DIR)")
+            if args.phase is not None:
+                raise CLIError("--phase needs --run")
+            task, robot, policy = args.task, args.robot, load_policy(args.policy)
+            base = parse_alpha(args.base or "0", alpha_dim(task, robot))
+            value = 0.3 if args.value is None else args.value
+        result = sweep_parameters(policy, task, robot, base, value,
                                   parameters=names, episodes=args.episodes, seed=args.seed,
                                   workers=args.workers)
     except (ValueError, FileNotFoundError) as e:
@@ -371,6 +393,8 @@ def _sweep_run(args: argparse.Namespace) -> int:
                           "success": dict(zip(result.names, result.success.tolist(),
                                               strict=True))}))
     else:
+        if what:
+            print(what)
         print(result.table())
     return 0
 

@@ -95,7 +95,7 @@ def _config(args: argparse.Namespace):
         # The run's own settings are the base; flags given now must agree with them
         # (train_expert refuses any change but the runtime fields).
         try:
-            saved = RunDir.open(args.out).config()
+            saved = RunDir.read_only(args.out).config()
         except (ValueError, OSError) as e:
             raise CLIError(str(e)) from None
         if saved.get("kind") != "herd-expert-v1":

@@ -180,23 +180,21 @@ class RunDir:
 
     @classmethod
     def open(cls, path: str | Path) -> RunDir:
-        """An existing run folder, ready to be resumed (sub-folders made, interrupted temp
-        files removed)."""
+        """An existing run folder, to be resumed under :meth:`lock` (sub-folders made)."""
         run = cls.read_only(path)
         run.phases_dir.mkdir(exist_ok=True)
         run.checkpoint_dir.mkdir(exist_ok=True)
         run.metrics_path.touch()
-        # temp files of writes a kill interrupted; the files they were replacing are intact
-        for folder in (run.path, run.phases_dir, run.checkpoint_dir):
-            for pattern in (".*.tmp", ".*.partial", ".*.partial.tmp"):
-                for junk in folder.glob(pattern):
-                    junk.unlink(missing_ok=True)
         return run
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Exclusive use of the folder while a run writes it (a second writer would interleave
-        steps). An OS lock: released by the kernel when the holder dies, even by kill -9."""
+        steps). An OS lock: released by the kernel when the holder dies, even by kill -9.
+
+        Once it holds the lock it removes the temp files of writes a kill interrupted (the
+        files they were replacing are intact). Only here: before the lock is held they may be
+        the live writes of the run that holds it."""
         import fcntl
 
         fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -205,9 +203,16 @@ class RunDir:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 raise RuntimeError(f"{self.path} is in use by another running transfer") from None
+            self._remove_interrupted_writes()
             yield
         finally:
             os.close(fd)
+
+    def _remove_interrupted_writes(self) -> None:
+        for folder in (self.path, self.phases_dir, self.checkpoint_dir):
+            for pattern in (".*.tmp", ".*.partial", ".*.partial.tmp"):
+                for junk in folder.glob(pattern):
+                    junk.unlink(missing_ok=True)
 
     def config(self) -> dict[str, Any]:
         cfg = dict(read_json(self.config_path))

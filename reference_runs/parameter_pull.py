@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--since", type=int, default=0, help="first phase to count")
     p.add_argument("--top", type=int, default=8, help="parameters to print, most held back first")
     args = p.parse_args(argv)
-    run = RunDir.open(args.run)
+    run = RunDir.read_only(args.run)
     cfg = run.config()
     if cfg.get("method") != "deps":
         p.error(f"{args.run} is a {cfg.get('method')} run, not deps")

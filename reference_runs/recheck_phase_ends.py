@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
     route_mujoco_warnings()
-    run = RunDir.open(args.run)
+    run = RunDir.read_only(args.run)
     cfg = run.config()
     rows = []
     for rec in run.phases():

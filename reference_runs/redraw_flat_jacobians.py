@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=0, help="sampler processes (0: in-process)")
     args = p.parse_args(argv)
     route_mujoco_warnings()
-    run = RunDir.open(args.run)
+    run = RunDir.read_only(args.run)
     cfg = run.config()
     if cfg.get("method") != "deps":
         p.error(f"{args.run} is a {cfg.get('method')} run, not deps")

@@ -348,9 +348,21 @@ def test_resume_refuses_another_run(tmp_path, npz_expert):
                 resume=True, sampler_factory=_refuse)
     with pytest.raises(FileExistsError):
         run(_fake_cfg(npz_expert), tmp_path / "r", sampler_factory=_refuse)
-    with RunDir(tmp_path / "r").lock(), pytest.raises(RuntimeError, match="in use"):
-        run(_fake_cfg(npz_expert, max_iters=2), tmp_path / "r", resume=True,
-            sampler_factory=_refuse)
+    # A refused resume must not touch the live run's files: its temp files may be writes in
+    # flight (a resume that cleaned up before taking the lock deleted them).
+    live = [tmp_path / "r" / ".state.json.tmp", tmp_path / "r" / "checkpoint" / ".p.npz.partial"]
+    with RunDir(tmp_path / "r").lock():
+        for f in live:
+            f.write_text("being written")
+        with pytest.raises(RuntimeError, match="in use"):
+            run(_fake_cfg(npz_expert, max_iters=2), tmp_path / "r", resume=True,
+                sampler_factory=_refuse)
+        assert all(f.is_file() for f in live)
+    # ... and once nobody holds the folder they are what a kill left behind: the resume
+    # removes them before it writes anything
+    run(_fake_cfg(npz_expert, max_iters=2), tmp_path / "r", resume=True,
+        sampler_factory=lambda c: FakeSampler())
+    assert not any(f.exists() for f in live)
 
 
 # -- real simulation: tiny runs on door / sawyer ------------------------------------------------
@@ -543,6 +555,25 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
                           (["--task", "door", "--robot", "sawyer", "--policy", str(dapg_expert),
                             "--phase", "0"], "--phase needs --run")):
         assert cli_main(["eval", *args]) == 2
+        assert message in capsys.readouterr().err
+    # herd sweep --run: the same policy and robot as base, each parameter taken to 1
+    sweep = ["--parameters", "arm_length,palm_shape", "--episodes", "1", "--seed", "5",
+             "--workers", "0", "--json"]
+    assert cli_main(["sweep", "--run", str(out), *sweep]) == 0
+    by_run = json.loads(capsys.readouterr().out)
+    assert by_run["value"] == 1.0 and set(by_run["success"]) == {"arm_length", "palm_shape"}
+    assert cli_main(["sweep", "--task", "door", "--robot", "sawyer", "--policy",
+                     str(run.checkpoint_dir / state["policy"]), "--base", str(target),
+                     "--value", "1", *sweep]) == 0
+    assert json.loads(capsys.readouterr().out) == by_run
+    assert cli_main(["sweep", "--run", str(out), *sweep[:-1]]) == 0
+    assert "the last checkpoint" in capsys.readouterr().out
+    for args, message in ((["--run", str(out), "--robot", "jaco"], "the run is door on sawyer"),
+                          (["--run", str(out), "--phase", "7"], "has no phase 7"),
+                          (["--task", "door", "--robot", "sawyer"], "--policy required"),
+                          (["--task", "door", "--robot", "sawyer", "--policy", str(dapg_expert),
+                            "--phase", "0"], "--phase needs --run")):
+        assert cli_main(["sweep", *args, "--episodes", "1", "--workers", "0"]) == 2
         assert message in capsys.readouterr().err
     # a checkpoint file gone for good (not just replaced by a newer one) is said so
     run.state_path.write_text(json.dumps({**state, "policy": "policy-9999999.npz"}))
