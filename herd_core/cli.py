@@ -252,22 +252,11 @@ def parse_alpha(text: str, dim: int):
 
 def _eval_run(args: argparse.Namespace) -> int:
     from herd_core.evaluation import evaluate
-    from herd_core.transfer import alpha_dim, load_policy
 
     if args.episodes < 1:
         raise CLIError("--episodes must be at least 1")
     try:
-        if args.run is not None:
-            task, robot, policy, alpha, what = _run_subject(args)
-        else:
-            missing = [f"--{k}" for k in ("task", "robot", "policy") if getattr(args, k) is None]
-            if missing:
-                raise CLIError(f"{', '.join(missing)} required (or --run DIR)")
-            if args.phase is not None:
-                raise CLIError("--phase needs --run")
-            task, robot, policy = args.task, args.robot, load_policy(args.policy)
-            alpha = parse_alpha(args.alpha or "0", alpha_dim(task, robot))
-            what = ""
+        task, robot, policy, alpha, what = _subject(args, args.alpha)
         result = evaluate(policy, task, robot, alpha, episodes=args.episodes,
                           seed=args.seed, deterministic=not args.stochastic)
     except (ValueError, FileNotFoundError) as e:
@@ -285,10 +274,29 @@ def _eval_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_subject(args: argparse.Namespace) -> tuple[str, str, Any, Any, str]:
-    """(task, robot, policy, α, what) of ``herd eval --run`` (and of ``herd sweep --run``, α
-    its base); --task/--robot must agree with the run, --policy and --alpha replace the run's
-    own."""
+def _subject(args: argparse.Namespace, alpha_text: str | None
+             ) -> tuple[str, str, Any, Any, str]:
+    """(task, robot, policy, α, what) that ``herd eval`` and ``herd sweep`` work on: a run's
+    (``--run``), or the one ``--task/--robot/--policy`` and ``alpha_text`` (eval's --alpha,
+    sweep's --base; default 0) name; ``what`` says which, "" for the latter."""
+    from herd_core.transfer import alpha_dim, load_policy
+
+    if args.run is not None:
+        return _run_subject(args, alpha_text)
+    missing = [f"--{k}" for k in ("task", "robot", "policy") if getattr(args, k) is None]
+    if missing:
+        raise CLIError(f"{', '.join(missing)} required (or --run DIR)")
+    if args.phase is not None:
+        raise CLIError("--phase needs --run")
+    policy = load_policy(args.policy)
+    alpha = parse_alpha(alpha_text or "0", alpha_dim(args.task, args.robot))
+    return args.task, args.robot, policy, alpha, ""
+
+
+def _run_subject(args: argparse.Namespace, alpha_text: str | None
+                 ) -> tuple[str, str, Any, Any, str]:
+    """:func:`_subject` of a run: --task/--robot must agree with the run, --policy and
+    ``alpha_text`` replace the run's own."""
     import numpy as np
 
     from herd_core.runs import RunDir, phase_robot, read_json
@@ -329,8 +337,8 @@ def _run_subject(args: argparse.Namespace) -> tuple[str, str, Any, Any, str]:
             policy, source = load_policy(args.policy), str(args.policy)
         else:
             policy, source = run.latest_policy()
-    if args.alpha is not None:
-        robot_alpha, where = parse_alpha(args.alpha, dim), f"α = {args.alpha}"
+    if alpha_text is not None:
+        robot_alpha, where = parse_alpha(alpha_text, dim), f"α = {alpha_text}"
     progress = float(np.linalg.norm(robot_alpha) / np.sqrt(dim))
     what = f"{run.path}: {source} on {where} (‖α‖/‖1‖ {progress:.3f})"
     return task, robot, policy, robot_alpha, what
@@ -363,25 +371,11 @@ def _sweep_arguments(p: argparse.ArgumentParser) -> None:
 
 def _sweep_run(args: argparse.Namespace) -> int:
     from herd_core.evaluation import sweep_parameters
-    from herd_core.transfer import alpha_dim, load_policy
 
     names = [n.strip() for n in args.parameters.split(",") if n.strip()] or None
-    what = ""
     try:
-        if args.run is not None:
-            # the run's subject, as herd eval --run takes it; --base plays --alpha's part
-            task, robot, policy, base, what = _run_subject(
-                argparse.Namespace(**{**vars(args), "alpha": args.base}))
-            value = 1.0 if args.value is None else args.value
-        else:
-            missing = [f"--{k}" for k in ("task", "robot", "policy") if getattr(args, k) is None]
-            if missing:
-                raise CLIError(f"{', '.join(missing)} required (or --run DIR)")
-            if args.phase is not None:
-                raise CLIError("--phase needs --run")
-            task, robot, policy = args.task, args.robot, load_policy(args.policy)
-            base = parse_alpha(args.base or "0", alpha_dim(task, robot))
-            value = 0.3 if args.value is None else args.value
+        task, robot, policy, base, what = _subject(args, args.base)
+        value = args.value if args.value is not None else 1.0 if args.run is not None else 0.3
         result = sweep_parameters(policy, task, robot, base, value,
                                   parameters=names, episodes=args.episodes, seed=args.seed,
                                   workers=args.workers)
