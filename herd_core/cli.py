@@ -519,6 +519,13 @@ def _transfer_lines(st) -> list[str]:
         zero = sum(r["jacobian_zero"] for r in st.phase_rows)
         lines.append(f"  Jacobians: {estimated} estimated, {zero} of them 0 (every rollout "
                      f"returned the same; see --jacobian-redraws)")
+    t = st.trend
+    if t is not None and st.state != "finished":
+        kind = "deterministic" if c.get("eval_deterministic", True) else "stochastic"
+        lines.append(f"  this phase, its first → last {t['window']:,} iterations: evaluations "
+                     f"({kind}) {_cell(t['evaluations_first'], '.2f')} → "
+                     f"{_cell(t['evaluations_last'], '.2f')}, training batches (sampled) "
+                     f"{_cell(t['batches_first'], '.2f')} → {_cell(t['batches_last'], '.2f')}")
     return lines
 
 

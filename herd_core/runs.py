@@ -399,6 +399,7 @@ class RunStatus:
     # transfer) how much ‖1 − α‖ shrank (distance)
     recent: dict[str, float] | None
     metrics: list[dict[str, Any]] = field(default_factory=list, repr=False)   # every record
+    trend: dict[str, Any] | None = None   # phase_trend() of the phase in progress
 
     def to_json(self, phases: int = 0) -> dict[str, Any]:
         """The status as plain JSON, with the last ``phases`` rows of the phase table."""
@@ -413,7 +414,7 @@ class RunStatus:
                 "success_rate": None if ev is None else ev["success_rate"],
                 "success_rate_kind": None if ev is None else ev["kind"],
                 "phases_done": self.phases_done, "idle_s": self.idle_s, "recent": self.recent,
-                "result": self.result,
+                "trend": self.trend, "result": self.result,
                 "phase_table": self.phase_rows[-phases:] if phases > 0 else []}
 
 
@@ -453,6 +454,44 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if j is not None and np.any(j):
             previous_j = j
     return rows
+
+
+TRAINING_KINDS = ("train", "final_train")
+
+
+def phase_trend(metrics: list[dict[str, Any]], window: int = 500, least: int = 100
+                ) -> dict[str, Any] | None:
+    """How the last phase's training is going: the mean evaluated success and the mean success
+    of the training batches over its first and its last ``window`` iterations (half the
+    phase each while it is shorter than 2·``window``). None before ``least`` iterations.
+
+    The two can part: NPG improves the sampled policy, an evaluation may use its mean (over
+    the 3,800 iterations of phase 264 of ``reference_runs/door_sawyer_deps_v4``, its batches
+    rose from 0.36 to 0.48 while its deterministic evaluations fell from 0.36 to 0.28). A
+    phase whose evaluations drift down is not getting closer to its check by training on."""
+    if not metrics or metrics[-1].get("kind") not in TRAINING_KINDS:
+        return None
+    phase, stretch = metrics[-1].get("phase"), []
+    for m in reversed(metrics):
+        if m.get("phase") != phase or m.get("kind") not in TRAINING_KINDS:
+            break
+        stretch.append(m)
+    stretch.reverse()
+    if len(stretch) < least:
+        return None
+    w = min(window, len(stretch) // 2)
+
+    def means(part: list[dict[str, Any]]) -> tuple[float | None, float | None]:
+        evals = [float(m["success_rate"]) for m in part if m.get("success_rate") is not None]
+        batch = [float(m["batch_success_rate"]) for m in part
+                 if m.get("batch_success_rate") is not None]
+        return (float(np.mean(evals)) if evals else None,
+                float(np.mean(batch)) if batch else None)
+
+    (e0, b0), (e1, b1) = means(stretch[:w]), means(stretch[-w:])
+    return {"phase": phase, "iterations": len(stretch), "window": w,
+            "evaluations_first": e0, "evaluations_last": e1,
+            "batches_first": b0, "batches_last": b1}
 
 
 MILESTONES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
@@ -522,4 +561,5 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
                      last=last, last_evaluation=evaluation, phase=phases[-1] if phases else None,
                      phases_done=sum(p.get("status") == "done" for p in phases),
                      phase_rows=phase_table(phases), idle_s=idle,
-                     recent=recent, metrics=metrics)
+                     recent=recent, metrics=metrics,
+                     trend=phase_trend(metrics) if "alpha" in (last or {}) else None)

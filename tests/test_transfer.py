@@ -19,7 +19,7 @@ import pytest
 from herd_core.cli import format_phase_rows, format_status, lagging_parameters
 from herd_core.cli import main as cli_main
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir, phase_table, progress_milestones, run_status
+from herd_core.runs import RunDir, phase_table, phase_trend, progress_milestones, run_status
 from herd_core.sampler import Batch, Trajectory
 from herd_core.transfer import TransferConfig, run
 
@@ -700,3 +700,39 @@ def test_evaluations_follow_eval_deterministic(tmp_path, npz_expert, capsys, det
     assert cli_main(["transfer", "--out", str(tmp_path / "r"), "--resume", "--workers", "0",
                      "--eval-deterministic", str(not deterministic)]) == 2
     assert "eval_deterministic" in capsys.readouterr().err
+
+
+def test_status_shows_how_the_phase_in_progress_is_going(tmp_path) -> None:
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D, "eval_episodes": 24,
+                                             "q": 0.667})
+    records = [{"kind": "check", "phase": 3, "success_rate": 0.5, "batch_success_rate": None}]
+    # 300 training iterations of phase 4: evaluations every 10th, batches climbing 0.2 → 0.5
+    # while the evaluations fall 0.6 → 0.3
+    for e in range(300):
+        records.append({"kind": "train", "phase": 4, "e": e,
+                        "success_rate": 0.6 - 0.001 * e if e % 10 == 0 else None,
+                        "batch_success_rate": 0.2 + 0.001 * e})
+    for k, r in enumerate(records):
+        run_dir.append_metric(r | {"step": k, "alpha": [0.5] * D, "alpha_progress": 0.5,
+                                   "sim_episodes": 12 * k, "env_steps": 2400 * k,
+                                   "train_iters": k, "evaluations": k // 10,
+                                   "wall_time": 10.0 * k})
+    t = run_status(tmp_path / "r").trend
+    assert t is not None and (t["phase"], t["iterations"], t["window"]) == (4, 300, 150)
+    assert t["evaluations_first"] == pytest.approx(np.mean([0.6 - 0.001 * e
+                                                            for e in range(0, 150, 10)]))
+    assert t["evaluations_last"] == pytest.approx(np.mean([0.6 - 0.001 * e
+                                                           for e in range(150, 300, 10)]))
+    assert t["batches_first"] == pytest.approx(0.2 + 0.001 * 74.5)
+    assert t["batches_last"] == pytest.approx(0.2 + 0.001 * 224.5)
+    text = format_status(run_status(tmp_path / "r"))
+    assert ("this phase, its first → last 150 iterations: evaluations (deterministic) "
+            "0.53 → 0.38, training batches (sampled) 0.27 → 0.42") in text
+    assert run_status(tmp_path / "r").to_json()["trend"] == t
+    # the long-window case: 500 of each end once the phase is 1,000 iterations or longer
+    rows = records[1:] * 4
+    assert phase_trend(records[:1] + rows)["window"] == 500
+    # no trend before 100 iterations, nor while the run is between trainings
+    assert phase_trend(records[:100]) is None
+    assert phase_trend(records + [{"kind": "jacobian", "phase": 5}]) is None
