@@ -42,6 +42,7 @@ of the commit), so the file stays exactly what an uninterrupted run writes.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import os
@@ -334,6 +335,15 @@ class RunDir:
     def write_result(self, result: Mapping[str, Any], policy: GaussianMLPPolicy) -> None:
         atomic_save_policy(self.path / "policy.npz", policy)
         atomic_write_json(self.path / "result.json", dict(result))
+
+
+def run_folder_argument(text: str) -> RunDir:
+    """argparse ``type=`` for a run folder that a command only reads: a path that is not a run
+    is a usage error with the reason, not a traceback."""
+    try:
+        return RunDir.read_only(text)
+    except (FileNotFoundError, ValueError) as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def phase_robot(record: Mapping[str, Any]) -> np.ndarray:

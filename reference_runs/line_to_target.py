@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -20,12 +19,12 @@ from herd_core.env import make_env
 from herd_core.evaluation import evaluate, rate_text
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir, phase_robot, read_json
+from herd_core.runs import phase_robot, read_json, run_folder_argument
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("run", type=Path, help="a run folder")
+    p.add_argument("run", type=run_folder_argument, help="a run folder")
     p.add_argument("--phase", type=int, required=True, help="a phase that ended by training")
     p.add_argument("--fractions", default="0,0.1,0.25,0.5,1",
                    help="comma-separated fractions t of the way from the phase's robot to F(1)")
@@ -41,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
     route_mujoco_warnings()
-    run = RunDir.read_only(args.run)
+    run = args.run
     cfg = run.config()
     record_file = run.phases_dir / f"{args.phase:04d}.json"
     policy_file = run.phases_dir / f"{args.phase:04d}.npz"

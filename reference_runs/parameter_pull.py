@@ -12,24 +12,23 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from herd_core.assembly.parameters import parameter_names
-from herd_core.runs import RunDir
+from herd_core.runs import run_folder_argument
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("run", type=Path, help="a deps run folder")
+    p.add_argument("run", type=run_folder_argument, help="a deps run folder")
     p.add_argument("--since", type=int, default=0, help="first phase to count")
     p.add_argument("--top", type=int, default=8, help="parameters to print, most held back first")
     args = p.parse_args(argv)
-    run = RunDir.read_only(args.run)
+    run = args.run
     cfg = run.config()
     if cfg.get("method") != "deps":
-        p.error(f"{args.run} is a {cfg.get('method')} run, not deps")
+        p.error(f"{run.path} is a {cfg.get('method')} run, not deps")
     names = parameter_names(cfg["robot"])
     J, steps, phases, flat = [], [], [], 0
     for ph in run.phases():
@@ -43,10 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         steps.append(np.asarray(ph["l"], dtype=np.float64))
         phases.append(ph["phase"])
     if not J:
-        p.error(f"{args.run} has no non-zero Jacobian since phase {args.since}")
+        p.error(f"{run.path} has no non-zero Jacobian since phase {args.since}")
     Jn, L = np.array(J), np.array(steps)
     alpha = np.asarray(run.metrics()[-1]["alpha"], dtype=np.float64)
-    print(f"{args.run}: {len(J)} non-zero Jacobians in phases {phases[0]}–{phases[-1]} "
+    print(f"{run.path}: {len(J)} non-zero Jacobians in phases {phases[0]}–{phases[-1]} "
           f"({flat} flat ones left out); mean step per parameter {L.mean():+.4f}")
     print(f"{'parameter':<24} {'α now':>6} {'J_i < 0':>9} {'J_i/‖J‖':>8} {'step l_i':>9}")
     pull = Jn.mean(axis=0)

@@ -13,19 +13,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from herd_core.evaluation import evaluate
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir
+from herd_core.runs import run_folder_argument
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("run", type=Path, help="a run folder")
+    p.add_argument("run", type=run_folder_argument, help="a run folder")
     p.add_argument("--phases", default="0-999999", help="a range FIRST-LAST (inclusive)")
     p.add_argument("--episodes", type=int, default=48, help="fresh episodes per phase")
     p.add_argument("--seed", type=int, default=777, help="scene seed of every re-evaluation")
@@ -39,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
     route_mujoco_warnings()
-    run = RunDir.read_only(args.run)
+    run = args.run
     cfg = run.config()
     rows = []
     for rec in run.phases():

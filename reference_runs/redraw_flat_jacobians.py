@@ -14,30 +14,29 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from herd_core.deps import estimate_jacobian, jacobian_returns
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir
+from herd_core.runs import run_folder_argument
 from herd_core.sampler import Sampler
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("run", type=Path, help="a deps run folder")
+    p.add_argument("run", type=run_folder_argument, help="a deps run folder")
     p.add_argument("--phases", help="comma-separated phase numbers (default: every flat one)")
     p.add_argument("--max-draws", type=int, default=8, help="scene sets per phase at most")
     p.add_argument("--seed", type=int, default=1000, help="scene seeds (phase p uses seed + p)")
     p.add_argument("--workers", type=int, default=0, help="sampler processes (0: in-process)")
     args = p.parse_args(argv)
     route_mujoco_warnings()
-    run = RunDir.read_only(args.run)
+    run = args.run
     cfg = run.config()
     if cfg.get("method") != "deps":
-        p.error(f"{args.run} is a {cfg.get('method')} run, not deps")
+        p.error(f"{run.path} is a {cfg.get('method')} run, not deps")
     phases = {rec["phase"]: rec for rec in run.phases() if rec.get("jacobian_rho") is not None}
     if args.phases:
         chosen = [int(x) for x in args.phases.split(",")]
@@ -50,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     with Sampler(cfg["task"], cfg["robot"], workers=args.workers) as sampler:
         for phase in chosen:
             rec = phases[phase]
-            policy_file = args.run / "phases" / f"{phase - 1:04d}.npz"
+            policy_file = run.phases_dir / f"{phase - 1:04d}.npz"
             if not policy_file.is_file():
                 print(f"phase {phase}: no policy file {policy_file.name} (an untrained phase)",
                       file=sys.stderr)

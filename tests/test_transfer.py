@@ -610,11 +610,11 @@ def test_status_into_a_closed_pipe_stops_quietly(tmp_path):
     assert proc.returncode == 1 and proc.stderr == ""
 
 
-def _snapshot_module():
+def _reference_runs_script(name: str):
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "reference_runs" / "snapshot.py"
-    spec = importlib.util.spec_from_file_location("reference_runs_snapshot", path)
+    path = REPO / "reference_runs" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"reference_runs_{name}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -626,7 +626,7 @@ def test_snapshot_keeps_a_resumable_run_without_the_third_party_expert(tmp_path,
     from herd_core.runs import atomic_save_policy
     from herd_core.transfer import load_policy
 
-    snapshot = _snapshot_module()
+    snapshot = _reference_runs_script("snapshot")
     out = tmp_path / "run"
     base = ["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
             "--expert", str(dapg_expert), "--out", str(out), "--workers", "0", "--horizon", "10",
@@ -736,3 +736,37 @@ def test_status_shows_how_the_phase_in_progress_is_going(tmp_path) -> None:
     # no trend before 100 iterations, nor while the run is between trainings
     assert phase_trend(records[:100]) is None
     assert phase_trend(records + [{"kind": "jacobian", "phase": 5}]) is None
+
+
+def test_mean_vs_sampled_plays_the_same_scenes_both_ways(tmp_path, capsys):
+    script = _reference_runs_script("mean_vs_sampled")
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D})
+    run_dir.write_phase(1, {"phase": 1, "status": "done", "alpha_start": [0.0] * D,
+                            "alpha_end": [0.25] * D},
+                        GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0))
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*"))
+    assert script.main([str(tmp_path / "r"), "--phase", "1", "--episodes", "2",
+                        "--per-episode"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "the policy that ended phase 1 on phase 1's robot (‖α‖/‖1‖ 0.250)" in lines[0]
+    assert lines[1].strip().startswith("mean actions: success 0 of 2")
+    assert lines[4].strip().startswith("sampled actions: success 0 of 2")
+    assert [line.split(":")[0].strip() for line in lines[2:4] + lines[5:7]] == \
+        ["scene 777", "scene 778"] * 2
+    # the same scene, played with the mean and with noise, goes differently
+    assert lines[2].split(":", 1)[1] != lines[5].split(":", 1)[1]
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
+    # a folder that is not a run, a run of another task, a phase without a policy
+    (tmp_path / "h").mkdir()
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "h")])
+    assert "is not a herd run folder" in capsys.readouterr().err
+    RunDir.create(tmp_path / "ham", {"task": "hammer", "robot": "sawyer", "method": "deps",
+                                     "seed": 0, "alpha_dim": D})
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "ham")])
+    assert "is a hammer run" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--phase", "2"])
+    assert "phase 2 of" in capsys.readouterr().err

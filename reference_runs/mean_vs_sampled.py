@@ -1,0 +1,105 @@
+"""Where a door policy's mean actions fail and its sampled actions do not: the same scenes
+played both ways, each episode's furthest handle turn, door swing and palm-to-handle distance.
+
+A DEPS phase ends on a deterministic evaluation (the policy's mean); NPG trains the sampled
+policy. When the two part (``herd status``: "this phase, its first → last … iterations"), this
+says at which stage of the task the mean policy stops. It uses a run's newest checkpoint on the
+robot it is training on, or with ``--phase N`` the policy that ended phase N on that phase's
+robot. Stochastic episodes draw their noise as :func:`herd_core.evaluation.evaluate` does. It
+writes nothing, so it can run beside the live transfer.
+
+    python reference_runs/mean_vs_sampled.py reference_runs/door_sawyer_deps_v4
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from herd_core.env import make_env
+from herd_core.evaluation import rate_text
+from herd_core.mujoco_warnings import route_mujoco_warnings
+from herd_core.policy import GaussianMLPPolicy
+from herd_core.runs import phase_robot, read_json, run_folder_argument
+from herd_core.tasks import HORIZON
+from herd_core.tasks.base import SUCCESS_STEPS
+from herd_core.tasks.door import OPEN_ANGLE
+
+# The latch joint's range is 0–1.8 rad; past this the hand has clearly turned the handle.
+HANDLE_TURNED = 0.5
+# The dense reward's first bonus: the door has started to swing.
+DOOR_MOVED = 0.2
+
+
+def play(env, policy, seed: int, rng: np.random.Generator | None) -> dict[str, float]:
+    """One episode; its success steps and the furthest the task got."""
+    task = env.task
+    obs, _ = env.reset(seed=seed)
+    hits, latch, hinge, gap = 0, 0.0, 0.0, np.inf
+    for _ in range(HORIZON):
+        obs, _, _, truncated, info = env.step(policy.act(obs, deterministic=rng is None, rng=rng))
+        hits += info["success"]
+        latch = max(latch, float(env.data.qpos[task.latch_adr]))
+        hinge = max(hinge, float(env.data.qpos[task.hinge_adr]))
+        gap = min(gap, float(np.linalg.norm(env.data.site_xpos[task.grasp_site]
+                                            - env.data.site_xpos[task.handle_site])))
+        if truncated:
+            break
+    return {"hits": hits, "latch": latch, "hinge": hinge, "gap": gap}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
+    p.add_argument("run", type=run_folder_argument, help="a door run folder")
+    p.add_argument("--phase", type=int, help="the policy that ended this phase, on its robot")
+    p.add_argument("--episodes", type=int, default=24, help="scenes, each played both ways")
+    p.add_argument("--seed", type=int, default=777, help="the first scene's seed")
+    p.add_argument("--per-episode", action="store_true", help="also one line per scene")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be at least 1")
+    route_mujoco_warnings()
+    run = args.run
+    cfg = run.config()
+    if cfg.get("task") != "door":
+        p.error(f"{run.path} is a {cfg.get('task')} run; this reads the door's handle and hinge")
+    phases = run.phases()
+    if args.phase is None:
+        if not phases:
+            p.error(f"{run.path} has no phase yet")
+        policy, what = run.latest_policy()
+        alpha, where = phase_robot(phases[-1]), f"phase {phases[-1]['phase']}'s robot"
+    else:
+        record_file = run.phases_dir / f"{args.phase:04d}.json"
+        policy_file = run.phases_dir / f"{args.phase:04d}.npz"
+        if not record_file.is_file() or not policy_file.is_file():
+            p.error(f"phase {args.phase} of {run.path} has no record or saved no policy")
+        policy, what = GaussianMLPPolicy.load(policy_file), f"the policy that ended phase {args.phase}"
+        alpha, where = phase_robot(read_json(record_file)), f"phase {args.phase}'s robot"
+    env = make_env("door", cfg["robot"], alpha=alpha)
+    print(f"{run.path}: {what} on {where} (‖α‖/‖1‖ {np.linalg.norm(alpha) / np.sqrt(alpha.size):.3f}),"
+          f" scenes {args.seed}–{args.seed + args.episodes - 1}")
+    for name in ("mean", "sampled"):
+        rows = [play(env, policy, args.seed + i,
+                     None if name == "mean" else np.random.default_rng([args.seed, i]))
+                for i in range(args.episodes)]
+        hits = np.array([r["hits"] for r in rows])
+        latch = np.array([r["latch"] for r in rows])
+        hinge = np.array([r["hinge"] for r in rows])
+        gap = np.array([r["gap"] for r in rows])
+        print(f"{name:>8} actions: success {rate_text(int(np.sum(hits > SUCCESS_STEPS)), args.episodes)}"
+              f"; handle turned in {int(np.sum(latch > HANDLE_TURNED))}, door moved in "
+              f"{int(np.sum(hinge > DOOR_MOVED))}, door open in {int(np.sum(hinge >= OPEN_ANGLE))}"
+              f"; closest palm–handle distance, median {100 * np.median(gap):.1f} cm")
+        if args.per_episode:
+            for i, r in enumerate(rows):
+                print(f"          scene {args.seed + i}: latch {r['latch']:.2f} rad, hinge "
+                      f"{r['hinge']:.2f} rad, closest {100 * r['gap']:.1f} cm, "
+                      f"{r['hits']} success steps")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
