@@ -521,9 +521,8 @@ def _transfer_lines(st) -> list[str]:
                      f"returned the same; see --jacobian-redraws)")
     t = st.trend
     if t is not None and st.state != "finished":
-        kind = "deterministic" if c.get("eval_deterministic", True) else "stochastic"
         lines.append(f"  this phase, its first → last {t['window']:,} iterations: evaluations "
-                     f"({kind}) {_cell(t['evaluations_first'], '.2f')} → "
+                     f"({_evaluation_kind(c)}) {_cell(t['evaluations_first'], '.2f')} → "
                      f"{_cell(t['evaluations_last'], '.2f')}, training batches (sampled) "
                      f"{_cell(t['batches_first'], '.2f')} → {_cell(t['batches_last'], '.2f')}")
     return lines
@@ -540,6 +539,10 @@ def lagging_parameters(names, alpha, count: int = 3, gap: float = 0.05
     return [(names[i], float(a[i])) for i in order if a[i] <= a.mean() - gap]
 
 
+def _evaluation_kind(config: dict) -> str:
+    return "deterministic" if config.get("eval_deterministic", True) else "stochastic"
+
+
 def _count_lines(st, lines: list[str], transfer: bool) -> None:
     import numpy as np
 
@@ -548,7 +551,7 @@ def _count_lines(st, lines: list[str], transfer: bool) -> None:
     c, last = st.config, st.last
     ev = st.last_evaluation
     if ev is not None:
-        kind = "deterministic" if c.get("eval_deterministic", True) else "stochastic"
+        kind = _evaluation_kind(c)
         how = (f"{c.get('eval_episodes')} {kind} episodes; q = {c.get('q')}" if transfer
                else kind)
         # a 24-episode pass of q = 0.667 is compatible with a policy that succeeds half the time

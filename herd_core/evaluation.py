@@ -76,8 +76,10 @@ class EvalResult:
 
 
 def run_episode(env: HerdEnv, policy, seed: int, *, deterministic: bool = True,
-                rng: np.random.Generator | None = None) -> tuple[int, float]:
-    """One episode; returns (steps with success, sparse return)."""
+                rng: np.random.Generator | None = None,
+                on_step: Callable[[HerdEnv], None] | None = None) -> tuple[int, float]:
+    """One episode; returns (steps with success, sparse return). ``on_step(env)`` runs after
+    every env step, for callers that watch the state (reference_runs/mean_vs_sampled.py)."""
     obs, _ = env.reset(seed=seed)
     hits, ret = 0, 0.0
     for _ in range(HORIZON):
@@ -85,6 +87,8 @@ def run_episode(env: HerdEnv, policy, seed: int, *, deterministic: bool = True,
         obs, _, _, truncated, info = env.step(action)
         hits += info["success"]
         ret += info["sparse_reward"]
+        if on_step is not None:
+            on_step(env)
         if truncated:
             break
     return hits, ret

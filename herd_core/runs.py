@@ -571,5 +571,4 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
                      last=last, last_evaluation=evaluation, phase=phases[-1] if phases else None,
                      phases_done=sum(p.get("status") == "done" for p in phases),
                      phase_rows=phase_table(phases), idle_s=idle,
-                     recent=recent, metrics=metrics,
-                     trend=phase_trend(metrics) if "alpha" in (last or {}) else None)
+                     recent=recent, metrics=metrics, trend=phase_trend(metrics))

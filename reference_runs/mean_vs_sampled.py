@@ -19,11 +19,10 @@ import sys
 import numpy as np
 
 from herd_core.env import make_env
-from herd_core.evaluation import rate_text
+from herd_core.evaluation import rate_text, run_episode
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.runs import phase_robot, read_json, run_folder_argument
-from herd_core.tasks import HORIZON
 from herd_core.tasks.base import SUCCESS_STEPS
 from herd_core.tasks.door import OPEN_ANGLE
 
@@ -36,18 +35,16 @@ DOOR_MOVED = 0.2
 def play(env, policy, seed: int, rng: np.random.Generator | None) -> dict[str, float]:
     """One episode; its success steps and the furthest the task got."""
     task = env.task
-    obs, _ = env.reset(seed=seed)
-    hits, latch, hinge, gap = 0, 0.0, 0.0, np.inf
-    for _ in range(HORIZON):
-        obs, _, _, truncated, info = env.step(policy.act(obs, deterministic=rng is None, rng=rng))
-        hits += info["success"]
-        latch = max(latch, float(env.data.qpos[task.latch_adr]))
-        hinge = max(hinge, float(env.data.qpos[task.hinge_adr]))
-        gap = min(gap, float(np.linalg.norm(env.data.site_xpos[task.grasp_site]
-                                            - env.data.site_xpos[task.handle_site])))
-        if truncated:
-            break
-    return {"hits": hits, "latch": latch, "hinge": hinge, "gap": gap}
+    far = {"latch": 0.0, "hinge": 0.0, "gap": np.inf}
+
+    def watch(env) -> None:
+        far["latch"] = max(far["latch"], float(env.data.qpos[task.latch_adr]))
+        far["hinge"] = max(far["hinge"], float(env.data.qpos[task.hinge_adr]))
+        far["gap"] = min(far["gap"], float(np.linalg.norm(env.data.site_xpos[task.grasp_site]
+                                                          - env.data.site_xpos[task.handle_site])))
+
+    hits, _ = run_episode(env, policy, seed, deterministic=rng is None, rng=rng, on_step=watch)
+    return {"hits": hits, **far}
 
 
 def main(argv: list[str] | None = None) -> int:
