@@ -1,5 +1,6 @@
 """Where a door policy's mean actions fail and its sampled actions do not: the same scenes
-played both ways, each episode's furthest handle turn, door swing and palm-to-handle distance.
+played both ways, each episode's furthest handle turn, door swing and palm-to-handle distance,
+and which parts of the robot touched the handle.
 
 A DEPS phase ends on a deterministic evaluation (the policy's mean); NPG trains the sampled
 policy. When the two part (``herd status``: "this phase, its first → last … iterations"), this
@@ -18,6 +19,7 @@ import sys
 
 import numpy as np
 
+from herd_core.assembly.parameters import body_parts
 from herd_core.env import make_env
 from herd_core.evaluation import rate_text, run_episode
 from herd_core.mujoco_warnings import route_mujoco_warnings
@@ -32,19 +34,45 @@ HANDLE_TURNED = 0.5
 DOOR_MOVED = 0.2
 
 
-def play(env, policy, seed: int, rng: np.random.Generator | None) -> dict[str, float]:
-    """One episode; its success steps and the furthest the task got."""
+def robot_parts(env) -> dict[int, str]:
+    """Body id → robot part (:func:`herd_core.assembly.parameters.body_parts`)."""
+    asm = env.evolvable.assembly
+    if asm is None:
+        raise ValueError("the ADROIT hand alone has no evolving parts; this reads runs on a target robot")
+    return {env.model.body(name).id: part for name, part in body_parts(asm).items()}
+
+
+def play(env, policy, seed: int, rng: np.random.Generator | None,
+         parts: dict[int, str]) -> dict:
+    """One episode; its success steps, the furthest the task got and the robot parts that
+    touched the handle (the latch body, whose geoms the hand grasps)."""
     task = env.task
+    handle = env.model.body("latch").id
     far = {"latch": 0.0, "hinge": 0.0, "gap": np.inf}
+    touched: set[str] = set()
 
     def watch(env) -> None:
         far["latch"] = max(far["latch"], float(env.data.qpos[task.latch_adr]))
         far["hinge"] = max(far["hinge"], float(env.data.qpos[task.hinge_adr]))
         far["gap"] = min(far["gap"], float(np.linalg.norm(env.data.site_xpos[task.grasp_site]
                                                           - env.data.site_xpos[task.handle_site])))
+        bodies = env.model.geom_bodyid[env.data.contact.geom]   # (ncon, 2)
+        for pair in bodies[(bodies == handle).any(axis=1)]:
+            touched.update(parts[b] for b in pair.tolist() if b in parts)
 
     hits, _ = run_episode(env, policy, seed, deterministic=rng is None, rng=rng, on_step=watch)
-    return {"hits": hits, **far}
+    return {"hits": hits, **far, "touched": touched}
+
+
+def touch_counts(rows: list[dict]) -> str:
+    """"gripper base 9, thumb 7, …; the palm in 0": per part, the scenes it touched the handle in."""
+    counts: dict[str, int] = {}
+    for r in rows:
+        for part in r["touched"]:
+            counts[part] = counts.get(part, 0) + 1
+    listed = sorted(((n, p) for p, n in counts.items() if p != "palm"), key=lambda x: (-x[0], x[1]))
+    text = ", ".join(f"{p} {n}" for n, p in listed) or "nothing"
+    return f"{text}; the palm in {counts.get('palm', 0)}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,11 +104,12 @@ def main(argv: list[str] | None = None) -> int:
         policy, what = GaussianMLPPolicy.load(policy_file), f"the policy that ended phase {args.phase}"
         alpha, where = phase_robot(read_json(record_file)), f"phase {args.phase}'s robot"
     env = make_env("door", cfg["robot"], alpha=alpha)
+    parts = robot_parts(env)
     print(f"{run.path}: {what} on {where} (‖α‖/‖1‖ {np.linalg.norm(alpha) / np.sqrt(alpha.size):.3f}),"
           f" scenes {args.seed}–{args.seed + args.episodes - 1}")
     for name in ("mean", "sampled"):
         rows = [play(env, policy, args.seed + i,
-                     None if name == "mean" else np.random.default_rng([args.seed, i]))
+                     None if name == "mean" else np.random.default_rng([args.seed, i]), parts)
                 for i in range(args.episodes)]
         hits = np.array([r["hits"] for r in rows])
         latch = np.array([r["latch"] for r in rows])
@@ -90,11 +119,13 @@ def main(argv: list[str] | None = None) -> int:
               f"; handle turned in {int(np.sum(latch > HANDLE_TURNED))}, door moved in "
               f"{int(np.sum(hinge > DOOR_MOVED))}, door open in {int(np.sum(hinge >= OPEN_ANGLE))}"
               f"; closest palm–handle distance, median {100 * np.median(gap):.1f} cm")
+        print(f"          touched the handle, scenes per part: {touch_counts(rows)}")
         if args.per_episode:
             for i, r in enumerate(rows):
                 print(f"          scene {args.seed + i}: latch {r['latch']:.2f} rad, hinge "
                       f"{r['hinge']:.2f} rad, closest {100 * r['gap']:.1f} cm, "
-                      f"{r['hits']} success steps")
+                      f"{r['hits']} success steps; touched by "
+                      f"{', '.join(sorted(r['touched'])) or 'nothing'}")
     return 0
 
 

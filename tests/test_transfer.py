@@ -751,11 +751,15 @@ def test_mean_vs_sampled_plays_the_same_scenes_both_ways(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert "the policy that ended phase 1 on phase 1's robot (‖α‖/‖1‖ 0.250)" in lines[0]
     assert lines[1].strip().startswith("mean actions: success 0 of 2")
-    assert lines[4].strip().startswith("sampled actions: success 0 of 2")
-    assert [line.split(":")[0].strip() for line in lines[2:4] + lines[5:7]] == \
+    assert lines[5].strip().startswith("sampled actions: success 0 of 2")
+    for line in (lines[2], lines[6]):
+        assert line.strip().startswith("touched the handle, scenes per part: ")
+        assert re.search(r"; the palm in [012]$", line)
+    assert [line.split(":")[0].strip() for line in lines[3:5] + lines[7:9]] == \
         ["scene 777", "scene 778"] * 2
+    assert all("; touched by " in line for line in lines[3:5] + lines[7:9])
     # the same scene, played with the mean and with noise, goes differently
-    assert lines[2].split(":", 1)[1] != lines[5].split(":", 1)[1]
+    assert lines[3].split(":", 1)[1] != lines[7].split(":", 1)[1]
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
     # a folder that is not a run, a run of another task, a phase without a policy
     (tmp_path / "h").mkdir()
@@ -770,3 +774,26 @@ def test_mean_vs_sampled_plays_the_same_scenes_both_ways(tmp_path, capsys):
     with pytest.raises(SystemExit):
         script.main([str(tmp_path / "r"), "--phase", "2"])
     assert "phase 2 of" in capsys.readouterr().err
+
+
+def test_mean_vs_sampled_names_what_touches_the_handle(dapg_expert):
+    from herd_core.dapg_pickle import load_dapg_policy
+    from herd_core.env import make_env
+
+    script = _reference_runs_script("mean_vs_sampled")
+    expert = load_dapg_policy(dapg_expert)
+    hand = make_env("door", "sawyer")
+    # the source robot grasps the handle with its palm and fingers: no gripper part is there yet
+    row = script.play(hand, expert, 0, None, script.robot_parts(hand))
+    assert row["hits"] > 25
+    assert {"palm", "thumb", "first finger"} <= row["touched"]
+    assert not any(p.startswith("gripper") for p in row["touched"])
+    # on the target robot the hand has shrunk away: whatever touches it is the gripper's
+    target = make_env("door", "sawyer", alpha=np.ones(D))
+    touched = script.play(target, expert, 0, None, script.robot_parts(target))["touched"]
+    assert touched and all(p.startswith("gripper") for p in touched)
+    assert script.touch_counts([{"touched": {"palm", "thumb"}}, {"touched": {"thumb"}}, {"touched": set()}]) \
+        == "thumb 2; the palm in 1"
+    assert script.touch_counts([{"touched": set()}]) == "nothing; the palm in 0"
+    with pytest.raises(ValueError, match="no evolving parts"):
+        script.robot_parts(make_env("door", "adroit"))

@@ -38,7 +38,7 @@ from collections.abc import Iterable
 import mujoco
 import numpy as np
 
-from herd_core.assembly.build import ROBOT_BASE
+from herd_core.assembly.build import ROBOT_BASE, Assembly
 from herd_core.assembly.targets import compile_quietly
 from herd_core.evolution import (
     EvolutionParameter,
@@ -115,6 +115,21 @@ def parameter_group(name: str) -> str:
     if group is None:
         raise ValueError(f"unknown evolution parameter {name!r}")
     return group
+
+
+def body_parts(asm: Assembly) -> dict[str, str]:
+    """Body name → the part of the evolving robot it belongs to, in the words of the parameter
+    groups: "palm", "thumb", …, "little finger", "wrist", "forearm" for the hand; "gripper
+    base" and "gripper finger (thumb)" (the gripper finger that grows in the thumb's place)
+    for the gripper; "robot arm" for the arm's links. Says, for instance, what touches an
+    object."""
+    parts = {b: "robot arm" for b in asm.arm.bodies}
+    for body in asm.hand_bodies:
+        parts[body] = FINGER_GROUP.get(body[:2]) or body
+    for finger, bodies in asm.gripper.part_bodies.items():
+        label = "gripper base" if finger == "base" else f"gripper finger ({FINGER_GROUP[finger]})"
+        parts.update(dict.fromkeys(bodies, label))
+    return parts
 
 
 class _Reader:
