@@ -42,6 +42,17 @@ def robot_parts(env) -> dict[int, str]:
     return {env.model.body(name).id: part for name, part in body_parts(asm).items()}
 
 
+def switch_off_contacts(env, bodies: set[int]) -> int:
+    """Make the geoms of ``bodies`` collide with nothing (until the next ``set_alpha``, which
+    rewrites the evolving collision fields); returns how many geoms that was."""
+    m = env.model
+    geoms = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in bodies
+             and (m.geom_contype[g] or m.geom_conaffinity[g])]
+    m.geom_contype[geoms] = 0
+    m.geom_conaffinity[geoms] = 0
+    return len(geoms)
+
+
 def play(env, policy, seed: int, rng: np.random.Generator | None,
          parts: dict[int, str]) -> dict:
     """One episode; its success steps, the furthest the task got and the robot parts that
@@ -82,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=24, help="scenes, each played both ways")
     p.add_argument("--seed", type=int, default=777, help="the first scene's seed")
     p.add_argument("--per-episode", action="store_true", help="also one line per scene")
+    p.add_argument("--no-contact", action="append", default=[], metavar="PART",
+                   help='what if PART ("little finger", "gripper base", ...) touched nothing: '
+                        "its collisions are switched off (repeatable)")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
@@ -105,6 +119,13 @@ def main(argv: list[str] | None = None) -> int:
         alpha, where = phase_robot(read_json(record_file)), f"phase {args.phase}'s robot"
     env = make_env("door", cfg["robot"], alpha=alpha)
     parts = robot_parts(env)
+    unknown = sorted(set(args.no_contact) - set(parts.values()))
+    if unknown:
+        p.error(f"--no-contact: no part {', '.join(map(repr, unknown))} on this robot; parts: "
+                f"{', '.join(sorted(set(parts.values())))}")
+    switched_off = switch_off_contacts(env, {b for b, part in parts.items() if part in args.no_contact})
+    if args.no_contact:
+        what += f", with the collisions of {', '.join(args.no_contact)} switched off ({switched_off} geoms)"
     print(f"{run.path}: {what} on {where} (‖α‖/‖1‖ {np.linalg.norm(alpha) / np.sqrt(alpha.size):.3f}),"
           f" scenes {args.seed}–{args.seed + args.episodes - 1}")
     for name in ("mean", "sampled"):

@@ -774,6 +774,10 @@ def test_mean_vs_sampled_plays_the_same_scenes_both_ways(tmp_path, capsys):
     with pytest.raises(SystemExit):
         script.main([str(tmp_path / "r"), "--phase", "2"])
     assert "phase 2 of" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--phase", "1", "--no-contact", "elbow"])
+    assert "--no-contact: no part 'elbow' on this robot; parts: first finger, forearm" in \
+        capsys.readouterr().err
 
 
 def test_mean_vs_sampled_names_what_touches_the_handle(dapg_expert):
@@ -788,6 +792,10 @@ def test_mean_vs_sampled_names_what_touches_the_handle(dapg_expert):
     assert row["hits"] > 25
     assert {"palm", "thumb", "first finger"} <= row["touched"]
     assert not any(p.startswith("gripper") for p in row["touched"])
+    # what if the palm touched nothing: the same scene goes on without it
+    palm = {b for b, part in script.robot_parts(hand).items() if part == "palm"}
+    assert script.switch_off_contacts(hand, palm) > 0
+    assert "palm" not in script.play(hand, expert, 0, None, script.robot_parts(hand))["touched"]
     # on the target robot the hand has shrunk away: whatever touches it is the gripper's
     target = make_env("door", "sawyer", alpha=np.ones(D))
     touched = script.play(target, expert, 0, None, script.robot_parts(target))["touched"]
