@@ -19,6 +19,16 @@ import mujoco
 import numpy as np
 
 
+def is_below(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
+    """Whether ``body`` is ``ancestor`` or lies in its subtree of the kinematic tree (never for
+    the world body 0, which is nobody's descendant here)."""
+    while body > 0:
+        if body == ancestor:
+            return True
+        body = int(model.body_parentid[body])
+    return False
+
+
 def dls_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
     """One damped-least-squares step ``dq = J^T (J J^T + damping^2 I)^-1 err``.
 

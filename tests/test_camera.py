@@ -8,20 +8,14 @@ import pytest
 
 from app.camera import task_view
 from herd_core import make_env
+from herd_core.kinematics import is_below
 
 TASKS = ("door", "hammer", "relocate")
 ROBOTS = ("sawyer", "jaco")
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> set[int]:
-    out = set()
-    for body in range(model.nbody):
-        b = body
-        while b != 0 and b != root:
-            b = int(model.body_parentid[b])
-        if b == root:
-            out.add(body)
-    return out
+    return {body for body in range(model.nbody) if is_below(model, body, root)}
 
 
 def _first_body_hit(model, data, origin: np.ndarray, target: np.ndarray) -> int:

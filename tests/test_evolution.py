@@ -54,7 +54,7 @@ def test_names_and_groups_do_not_depend_on_task(robot):
     ("sawyer", {"thumb", "first finger"}), ("jaco", {"thumb", "first finger", "ring finger"})])
 def test_every_robot_body_is_named_as_a_part(robot, gripper_fingers):
     from herd_core.assembly.parameters import body_parts
-    from herd_core.assembly.placement import _is_below
+    from herd_core.kinematics import is_below
 
     env = herd_core.make_env("door", robot)
     parts = body_parts(env.evolvable.assembly)
@@ -70,7 +70,7 @@ def test_every_robot_body_is_named_as_a_part(robot, gripper_fingers):
     roots = (m.body("forearm").id, m.body("robot0_base").id)
     colliding = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
                  if m.geom_contype[g] or m.geom_conaffinity[g]}
-    robot_side = {b for b in colliding if any(_is_below(m, b, r) for r in roots)}
+    robot_side = {b for b in colliding if any(is_below(m, b, r) for r in roots)}
     assert robot_side and robot_side <= labelled, [m.body(b).name for b in robot_side - labelled]
 
 

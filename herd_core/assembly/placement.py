@@ -57,7 +57,7 @@ from herd_core.assembly.targets import (
     gripper_spec,
 )
 from herd_core.assets import adroit_asset_dir
-from herd_core.kinematics import body_pose, quat_error, solve_pose_ik
+from herd_core.kinematics import body_pose, is_below, quat_error, solve_pose_ik
 from herd_core.mujoco_warnings import route_mujoco_warnings
 
 TASKS: tuple[str, ...] = ("door", "hammer", "relocate")
@@ -574,7 +574,7 @@ def _clearance(
     """Smallest distance between a colliding robot geom and a colliding non-robot, non-hand geom."""
     robot = set(_robot_geoms(model, info).tolist())
     hand_bodies = {model.body(FOREARM_BODY).id}
-    hand_bodies |= {b for b in range(model.nbody) if _is_below(model, b, model.body(FOREARM_BODY).id)}
+    hand_bodies |= {b for b in range(model.nbody) if is_below(model, b, model.body(FOREARM_BODY).id)}
     others = [
         g for g in range(model.ngeom)
         if g not in robot and int(model.geom_bodyid[g]) not in hand_bodies
@@ -586,14 +586,6 @@ def _clearance(
             if _collides(model, g1, g2):
                 best = min(best, mujoco.mj_geomDistance(model, data, g1, g2, cap, fromto))
     return float(best)
-
-
-def _is_below(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
-    while body > 0:
-        if body == ancestor:
-            return True
-        body = int(model.body_parentid[body])
-    return False
 
 
 def _scene_states(targets: Sequence[WorkspaceTarget]) -> list[tuple[tuple[str, Vec3], ...]]:

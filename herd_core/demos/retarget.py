@@ -111,6 +111,7 @@ from scipy.spatial.transform import Rotation
 
 from herd_core.assets import adroit_asset_dir
 from herd_core.demos.visual import VisualDemo
+from herd_core.kinematics import is_below
 from herd_core.tasks.base import HAND_JOINTS
 
 ARM_JOINTS = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz")
@@ -433,11 +434,7 @@ class AdroitHand:
                           np.array([v for _, _, v, _ in found]))
 
     def _in_hand(self, body: int) -> bool:
-        while body > 0:
-            if body == self.forearm:
-                return True
-            body = int(self.model.body_parentid[body])
-        return False
+        return is_below(self.model, body, self.forearm)
 
     def set(self, q: np.ndarray) -> None:
         self.data.qpos[:] = q
