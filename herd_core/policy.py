@@ -10,6 +10,7 @@ DAPG is part of the policy so that imported experts run unchanged:
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -173,7 +174,8 @@ class GaussianMLPPolicy:
                            out_shift=z["out_shift"], out_scale=z["out_scale"],
                            min_log_std=float(header.get("min_log_std", -3.0)),
                            meta=dict(header.get("meta", {})))
-        except (OSError, KeyError, ValueError, json.JSONDecodeError) as e:
+        # a cut-short .npz still starts with the zip magic: numpy then raises BadZipFile/EOFError
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
             if isinstance(e, ValueError) and str(e).startswith(str(path)):
                 raise
             raise ValueError(f"{path}: not a readable herd policy file ({e})") from e

@@ -39,6 +39,19 @@ def _batch(p: GaussianMLPPolicy, n: int = 64, seed: int = 0):
     return obs, act, adv
 
 
+def test_policy_load_names_a_broken_file(tmp_path) -> None:
+    """A policy file cut short (kept zip magic) or of random bytes is a ValueError naming it,
+    not a zipfile traceback."""
+    path = tmp_path / "policy.npz"
+    _tiny().save(path)
+    assert GaussianMLPPolicy.load(path).obs_dim == 3
+    whole = path.read_bytes()
+    for broken in (whole[:300], whole[:len(whole) // 2], b"\x93NUMPY junk"):
+        path.write_bytes(broken)
+        with pytest.raises(ValueError, match="not a readable herd policy file"):
+            GaussianMLPPolicy.load(path)
+
+
 # -- torch mirror ----------------------------------------------------------------------------
 def test_torch_mirror_matches_numpy_policy() -> None:
     p = _tiny()
