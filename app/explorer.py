@@ -124,10 +124,13 @@ class Explorer:
 
         self._build_gui()
         self._refresh_summary()
-        if cfg.policy is not None:
-            self._load_policy(cfg.policy)
-        if cfg.run is not None:
-            self._load_run(cfg.run)
+        # What the config asked for and could not be opened; the page shows each too, and
+        # serve_explorer(strict=True) turns them into an error before the URL is printed.
+        self.startup_errors: list[str] = []
+        if cfg.policy is not None and not self._load_policy(cfg.policy):
+            self.startup_errors.append(f"policy {cfg.policy}: {self.last_error}")
+        if cfg.run is not None and not self._load_run(cfg.run):
+            self.startup_errors.append(f"run {cfg.run}: {self.last_error}")
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Explorer:
@@ -781,14 +784,18 @@ class Explorer:
         self._enqueue(load)
 
 def serve_explorer(config: ExplorerConfig | None = None, *, host: str = "127.0.0.1",
-                   port: int = 8080) -> Explorer:
+                   port: int = 8080, strict: bool = False) -> Explorer:
     """Start a viser server and a running explorer on it; print the URL.
 
     ``port=0`` lets the OS choose (read it back with ``explorer.server.get_port()``).
+    ``strict``: a policy or run in the config that cannot be opened raises ValueError (and
+    the server stops) instead of only showing the error in the page.
     """
     server = viser.ViserServer(host=host, port=port, verbose=False)
     try:
         explorer = Explorer(server, config, owns_server=True)
+        if strict and explorer.startup_errors:
+            raise ValueError("; ".join(explorer.startup_errors))
     except BaseException:
         server.stop()
         raise

@@ -687,6 +687,35 @@ def test_cli_flags() -> None:
     assert args.robot == "jaco" and args.run == Path("r") and args.port == 0
 
 
+def test_cli_rejects_bad_input_before_serving(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.cli import view_main
+    from app.explorer import Explorer
+
+    def served(self: Explorer) -> None:  # instead of waiting for Ctrl+C
+        self.stop()
+        raise AssertionError("the explorer was served despite the bad input")
+
+    monkeypatch.setattr(Explorer, "wait", served)
+
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a policy")
+    bad_xml = tmp_path / "bad.xml"
+    bad_xml.write_text("<mujoco><worldbody><geom/></worldbody>", encoding="utf-8")
+    cases = [(["--port", "70000"], "70000 is not a TCP port"),
+             (["--workers", "-1"], "-1 < 0"),
+             (["--run", str(tmp_path / "missing")], "no such file or folder"),
+             (["--xml", str(bad_xml)], f"--xml {bad_xml}: XML parse error"),
+             (["--run", str(tmp_path)], "not a herd run folder"),
+             (["--policy", str(junk)], f"policy {junk}: cannot load a policy")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            view_main([*argv, "--port", "0"] if "--port" not in argv else argv)
+        err = capsys.readouterr()
+        assert stop.value.code == 2 and message in err.err, (argv, err.err)
+        assert "herd explorer: http" not in err.out  # no URL: it failed before serving
+
+
 def test_record_writes_a_small_sweep(tmp_path: Path) -> None:
     from app.record import record
 
