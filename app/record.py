@@ -20,6 +20,7 @@ network. Meshes are decimated (``max_faces`` per mesh) so that a recording stays
 from __future__ import annotations
 
 import argparse
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,6 +72,15 @@ def record(task: str = "door", robot: str = "sawyer", out_dir: str | Path = "sta
         raise ValueError(f"unknown kind {kind!r}; valid: {', '.join(KINDS)}")
     if kind == "replay" and policy is None:
         raise ValueError("a replay recording needs a policy file")
+    # checked before anything is written: a bad value must not replace a good recording
+    if kind == "sweep" and frames < 2:
+        raise ValueError(f"a sweep needs frames >= 2 (α = 0 and α = 1), got {frames}")
+    if not (math.isfinite(fps) and fps > 0) or not (math.isfinite(hold) and hold >= 0):
+        raise ValueError(f"need fps > 0 and hold >= 0, got fps {fps}, hold {hold}")
+    if steps < 1 or every < 1:
+        raise ValueError(f"need steps >= 1 and every >= 1, got steps {steps}, every {every}")
+    if max_faces is not None and max_faces < 1:
+        raise ValueError(f"max_faces must be at least 1 (None keeps every face), got {max_faces}")
     states = human = None
     if kind == "demo":
         if demo is None:
@@ -235,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
         alpha = parse_alpha(args.alpha, alpha_dim(args.task, args.robot))
     rec = record(args.task, args.robot, args.out, kind=args.kind, frames=args.frames,
                  fps=args.fps, policy=args.policy, alpha=alpha, seed=args.seed,
-                 steps=args.steps, every=args.every, max_faces=args.max_faces or None,
+                 steps=args.steps, every=args.every, max_faces=None if args.max_faces == 0 else args.max_faces,
                  stem=args.stem, html=not args.no_html, demo=args.demo,
                  visual_demo=args.visual_demo)
     for p in (rec.viser_path, rec.html_path):
@@ -254,7 +264,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     route_mujoco_warnings()
     try:
         return run(build_parser().parse_args(argv))
-    except (CLIError, ValueError) as e:
+    except (CLIError, ValueError, OSError) as e:  # OSError: a missing --demo, an unwritable --out
         print(f"herd record: error: {e}", file=sys.stderr)
         return 2
 

@@ -716,6 +716,23 @@ def test_cli_rejects_bad_input_before_serving(tmp_path: Path, capsys: pytest.Cap
         assert "herd explorer: http" not in err.out  # no URL: it failed before serving
 
 
+def test_record_refuses_bad_values_before_writing(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    from app.record import main, record
+
+    out = tmp_path / "scenes"
+    for kwargs, message in [({"frames": 0}, "frames >= 2"), ({"frames": 1}, "frames >= 2"),
+                            ({"fps": 0.0}, "fps > 0"), ({"fps": float("nan")}, "fps > 0"),
+                            ({"every": 0}, "every >= 1"), ({"max_faces": -5}, "max_faces")]:
+        with pytest.raises(ValueError, match=message):
+            record("door", "sawyer", out, **kwargs)  # type: ignore[arg-type]
+    assert not out.exists()  # nothing written, so no good recording is ever replaced
+    missing = tmp_path / "missing.npz"
+    assert main(["--out", str(out), "--kind", "demo", "--demo", str(missing)]) == 2
+    assert f"herd record: error: [Errno 2] No such file or directory: '{missing}'" in \
+        capsys.readouterr().err
+
+
 def test_record_writes_a_small_sweep(tmp_path: Path) -> None:
     from app.record import record
 
