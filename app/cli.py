@@ -10,6 +10,8 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+from herd_core.cli import non_negative_int
+
 TASKS = ("door", "hammer", "relocate")
 ROBOTS = ("sawyer", "jaco")
 
@@ -20,13 +22,6 @@ def _port(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{port} is not a TCP port (0 to 65535; 0 lets the "
                                          "OS choose)")
     return port
-
-
-def _workers(text: str) -> int:
-    n = int(text)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"{n} < 0 (0 runs rollouts in-process)")
-    return n
 
 
 def build_view_parser(prog: str = "herd view") -> argparse.ArgumentParser:
@@ -44,7 +39,7 @@ def build_view_parser(prog: str = "herd view") -> argparse.ArgumentParser:
     p.add_argument("--xml", type=Path, default=None,
                    help="view this MJCF file instead (plain viewer, passive stepping)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=_workers, default=1,
+    p.add_argument("--workers", type=non_negative_int, default=1,
                    help="rollout processes for the Jacobian and training (0: in-process)")
     return p
 

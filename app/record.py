@@ -245,7 +245,8 @@ def run(args: argparse.Namespace) -> int:
         alpha = parse_alpha(args.alpha, alpha_dim(args.task, args.robot))
     rec = record(args.task, args.robot, args.out, kind=args.kind, frames=args.frames,
                  fps=args.fps, policy=args.policy, alpha=alpha, seed=args.seed,
-                 steps=args.steps, every=args.every, max_faces=None if args.max_faces == 0 else args.max_faces,
+                 steps=args.steps, every=args.every,
+                 max_faces=None if args.max_faces == 0 else args.max_faces,
                  stem=args.stem, html=not args.no_html, demo=args.demo,
                  visual_demo=args.visual_demo)
     for p in (rec.viser_path, rec.html_path):

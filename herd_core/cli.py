@@ -46,7 +46,8 @@ def _int_tuple(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-def _count(text: str) -> int:
+def non_negative_int(text: str) -> int:
+    """argparse type: a whole number >= 0 (also the explorer's ``--workers``)."""
     try:
         n = int(text)
     except ValueError:
@@ -421,7 +422,7 @@ def _export_run(args: argparse.Namespace) -> int:
 def _status_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="transfer run folder(s)")
     p.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
-    p.add_argument("--phases", type=_count, default=0, metavar="N",
+    p.add_argument("--phases", type=non_negative_int, default=0, metavar="N",
                    help="also list the last N phases (cost, check, step and Jacobian cosines)")
 
 

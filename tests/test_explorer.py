@@ -703,7 +703,7 @@ def test_cli_rejects_bad_input_before_serving(tmp_path: Path, capsys: pytest.Cap
     bad_xml = tmp_path / "bad.xml"
     bad_xml.write_text("<mujoco><worldbody><geom/></worldbody>", encoding="utf-8")
     cases = [(["--port", "70000"], "70000 is not a TCP port"),
-             (["--workers", "-1"], "-1 < 0"),
+             (["--workers", "-1"], "expected 0 or more, got -1"),
              (["--run", str(tmp_path / "missing")], "no such file or folder"),
              (["--xml", str(bad_xml)], f"--xml {bad_xml}: XML parse error"),
              (["--run", str(tmp_path)], "not a herd run folder"),
