@@ -27,6 +27,7 @@ class RunView:
     # (name, inode, mtime, size) of each phase file: one that did not change is not re-read
     # (phase files are replaced atomically, so a rewrite has a new inode)
     phase_stamps: tuple[tuple[str, int, int, int], ...] = ()
+    fork: dict[str, Any] | None = None    # fork.json: the run this one branched from
 
     # -- phases --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -115,9 +116,15 @@ class RunView:
         from herd_core.runs import lock_holder, run_state
 
         status = run_state(lock_holder(self.path), started=True, finished=bool(self.result))
-        return (f"**run** `{self.path.name}`: {c.get('method', '?')} on {c.get('task', '?')} / "
+        text = (f"**run** `{self.path.name}`: {c.get('method', '?')} on {c.get('task', '?')} / "
                 f"{c.get('robot', '?')}, {len(self.phases)} phases, {episodes} episodes, "
                 f"{iters} NPG iterations, {status}")
+        if self.fork is not None:
+            f = self.fork
+            changes = ", ".join(f"{k} {old} → {new}" for k, (old, new) in f.get("changed", {}).items())
+            text += (f"; forked from `{Path(str(f.get('parent'))).name}` in phase {f.get('phase')}"
+                     f" ({changes or 'no settings changed'})")
+        return text
 
     def _count(self, rate: float) -> str:
         """" (16 of 24, 95 % interval 47–82 %)" for a rate of the run's evaluations."""
@@ -171,7 +178,8 @@ def load_run(path: str | Path, previous: RunView | None = None) -> RunView:
         stamps.append(stamp)
     return RunView(path=run.path, config=run.config(), phases=tuple(phases),
                    metrics=metrics, metrics_end=end, metrics_tail=tail, phase_stamps=tuple(stamps),
-                   result=read_json(result_path) if result_path.is_file() else None)
+                   result=read_json(result_path) if result_path.is_file() else None,
+                   fork=run.fork_info())
 
 
 _TAIL_BYTES = 256   # part of the last record, its wall time included: differs after a resume

@@ -8,6 +8,7 @@ the main module, do not pull torch in.
     herd transfer --task door --robot sawyer --method deps --expert door-v0.pickle --out runs/d0
     herd transfer --out runs/d0 --resume              # continue a killed or budget-limited run
     herd status runs/d0                               # where it stands (running, phase, α, ...)
+    herd fork runs/d0 --out runs/d0s --eval-deterministic false   # branch it, other protocol
     herd eval --task door --robot sawyer --policy runs/d0/policy.npz --alpha 1 --episodes 100
     herd sweep --task door --robot sawyer --policy door-v0.pickle --base 0 --value 0.3
 """
@@ -89,7 +90,11 @@ def _transfer_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--torch-threads", type=int, default=1,
                    help="threads of the NPG update (default 1: results depend on the thread "
                    "count, and one thread degrades least on a busy machine)")
-    g = p.add_argument_group("config overrides (TransferConfig fields; defaults: paper table 5)")
+    _override_arguments(p.add_argument_group(
+        "config overrides (TransferConfig fields; defaults: paper table 5)"))
+
+
+def _override_arguments(g) -> None:
     for name, default in _override_fields():
         flag = "--" + name.replace("_", "-")
         if isinstance(default, bool):
@@ -103,12 +108,16 @@ def _transfer_arguments(p: argparse.ArgumentParser) -> None:
             raise TypeError(f"no CLI type for TransferConfig.{name}")
 
 
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    return {name: getattr(args, name) for name, _ in _override_fields()
+            if getattr(args, name) is not None}
+
+
 def _transfer_config(args: argparse.Namespace):
     from herd_core.runs import RunDir
     from herd_core.transfer import TransferConfig
 
-    overrides = {name: getattr(args, name) for name, _ in _override_fields()
-                 if getattr(args, name) is not None}
+    overrides = _overrides(args)
     for name in ("seed", "workers", "max_iters"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
@@ -193,6 +202,29 @@ def _transfer_run(args: argparse.Namespace) -> int:
                       "success_rate": result.success_rate, "sim_episodes": result.sim_episodes,
                       "env_steps": result.env_steps, "train_iters": result.train_iters,
                       "phases": result.phases, "wall_time": round(result.wall_time, 1)}))
+    return 0
+
+
+# -- fork ---------------------------------------------------------------------------------------
+def _fork_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", type=Path, metavar="RUN", help="a stopped transfer run folder")
+    p.add_argument("--out", type=Path, required=True, help="the new run folder")
+    _override_arguments(p.add_argument_group(
+        "settings to change from the fork's first step on (TransferConfig fields)"))
+
+
+def _fork_run(args: argparse.Namespace) -> int:
+    from herd_core.transfer import fork
+
+    try:
+        new = fork(args.run, args.out, **_overrides(args))
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        raise CLIError(str(e)) from None
+    info = new.fork_info() or {}
+    changes = ", ".join(f"{k} {old} → {value}" for k, (old, value) in info["changed"].items())
+    print(f"{new.path}: fork of {info['parent']} at step {info['step']:,} (phase "
+          f"{info['phase']}); {changes or 'no settings changed'}. Go on with: herd transfer "
+          f"--out {new.path} --resume")
     return 0
 
 
@@ -473,6 +505,12 @@ def format_status(st, phases: int = 0) -> str:
     if last is None:
         return head + "\n  no step recorded yet"
     lines = [head]
+    if st.fork is not None:
+        f = st.fork
+        changes = ", ".join(f"{k} {old} → {new}" for k, (old, new) in f.get("changed", {}).items())
+        lines.append(f"  forked from {f.get('parent')} at step {f.get('step'):,} (phase "
+                     f"{f.get('phase')}, {f.get('train_iters') or 0:,} iterations): "
+                     f"{changes or 'no settings changed'}")
     if transfer:
         lines += _transfer_lines(st)
     elif last.get("curriculum_stage") is not None:
@@ -522,7 +560,8 @@ def _transfer_lines(st) -> list[str]:
                      f"returned the same; see --jacobian-redraws)")
     t = st.trend
     if t is not None and st.state != "finished":
-        lines.append(f"  this phase, its first → last {t['window']:,} iterations: evaluations "
+        since = " since the fork" if st.fork is not None and t["iterations"] <= last["e"] else ""
+        lines.append(f"  this phase{since}, its first → last {t['window']:,} iterations: evaluations "
                      f"({_evaluation_kind(c)}) {_cell(t['evaluations_first'], '.2f')} → "
                      f"{_cell(t['evaluations_last'], '.2f')}, training batches (sampled) "
                      f"{_cell(t['batches_first'], '.2f')} → {_cell(t['batches_last'], '.2f')}")
@@ -544,19 +583,29 @@ def _evaluation_kind(config: dict) -> str:
     return "deterministic" if config.get("eval_deterministic", True) else "stochastic"
 
 
+def _settings_at(st, record: dict) -> dict:
+    """The run's settings when ``record`` was written: in a fork, a record from before the
+    fork step was written by the parent, under the settings the fork changed."""
+    f = st.fork
+    if f is None or int(record.get("step", 0)) >= int(f.get("step", 0)):
+        return st.config
+    return {**st.config, **{k: old for k, (old, _) in f.get("changed", {}).items()}}
+
+
 def _count_lines(st, lines: list[str], transfer: bool) -> None:
     import numpy as np
 
     from herd_core.evaluation import logged_rate_text
 
-    c, last = st.config, st.last
+    last = st.last
     ev = st.last_evaluation
     if ev is not None:
-        kind = _evaluation_kind(c)
-        how = (f"{c.get('eval_episodes')} {kind} episodes; q = {c.get('q')}" if transfer
+        at = _settings_at(st, ev)
+        kind = _evaluation_kind(at)
+        how = (f"{at.get('eval_episodes')} {kind} episodes; q = {at.get('q')}" if transfer
                else kind)
         # a 24-episode pass of q = 0.667 is compatible with a policy that succeeds half the time
-        count = logged_rate_text(ev["success_rate"], c.get("eval_episodes") if transfer else None)
+        count = logged_rate_text(ev["success_rate"], at.get("eval_episodes") if transfer else None)
         lines.append(f"  last evaluation: success {ev['success_rate']:.3f}"
                      f"{f' = {count}' if count else ''} ({ev['kind']}, {how})")
     lines.append(f"  {last['train_iters']:,} NPG iterations, {last['sim_episodes']:,} simulation "
@@ -657,6 +706,8 @@ Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argpar
 COMMANDS: dict[str, Command] = {
     "transfer": ("transfer a policy from the source robot to a target robot",
                  _transfer_arguments, _transfer_run),
+    "fork": ("branch a stopped transfer run at its last checkpoint into a new folder, with "
+             "changed settings", _fork_arguments, _fork_run),
     "eval": ("success rate of a policy on one robot F(alpha)", _eval_arguments, _eval_run),
     "sweep": ("success of a policy with one evolution parameter at a time moved from a base "
               "robot", _sweep_arguments, _sweep_run),

@@ -14,13 +14,16 @@ Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is
       checkpoint/policy-SSSSSSS.npz  policy after step SSSSSSS
       checkpoint/baseline-SSSSSSS.npz  value baseline (weights + Adam state, MLPBaseline.state_dict)
       policy.npz, result.json        the final policy and outcome, once the run is finished
+      fork.json                      only in a fork (``herd fork``): the run it branched from,
+                                     at which step, and the settings it changed
       .lock                          flock()-ed by the process running the transfer
 
 A metrics record holds at least: ``step`` (0, 1, ...), ``kind`` (``check``: line 5 of
 Algorithm 1, ``jacobian``, ``train``: one NPG iteration, ``final_check``: the first evaluation
 on F(1), ``final_train``: an NPG iteration on F(1)), ``phase``, ``e`` (iteration in the phase),
 ``alpha`` (list, α when the step began), ``alpha_progress`` (‖α‖/‖1‖), ``alpha_mean``,
-``success_rate`` (this step's deterministic evaluation, or null when it evaluated nothing),
+``success_rate`` (this step's evaluation, with mean actions unless ``eval_deterministic`` is
+false, or null when it evaluated nothing),
 ``batch_success_rate``, ``sim_episodes``, ``env_steps``, ``train_iters``, ``evaluations``
 (cumulative counts) and ``wall_time`` (seconds, cumulative over resumes). ``train`` records
 add the NPG statistics and the iteration's ``sample_time`` / ``update_time``. With
@@ -59,6 +62,7 @@ from herd_core.policy import GaussianMLPPolicy
 
 FORMAT = "herd-run-v1"
 STATE_FORMAT = "herd-run-state-v1"
+FORK_FORMAT = "herd-fork-v1"
 
 
 # -- atomic files --------------------------------------------------------------------------------
@@ -152,6 +156,10 @@ class RunDir:
     @property
     def state_path(self) -> Path:
         return self.checkpoint_dir / "state.json"
+
+    @property
+    def fork_path(self) -> Path:
+        return self.path / "fork.json"
 
     # lifecycle
     @classmethod
@@ -336,6 +344,68 @@ class RunDir:
         atomic_save_policy(self.path / "policy.npz", policy)
         atomic_write_json(self.path / "result.json", dict(result))
 
+    # forks
+    def fork_info(self) -> dict[str, Any] | None:
+        """fork.json of a run made by :meth:`branch`, or None for a run started from scratch."""
+        return read_json(self.fork_path) if self.fork_path.is_file() else None
+
+    def branch(self, dest: str | Path, config: Mapping[str, Any],
+               changed: Mapping[str, tuple[Any, Any]]) -> RunDir:
+        """Copy this stopped run, as its last checkpoint left it, into the new folder ``dest``
+        with ``config`` (without "format") as its config.json, and record the fork there.
+
+        What is copied is exactly what resuming reads: metrics.jsonl up to the checkpoint's
+        ``metrics_bytes`` (lines a kill left uncommitted stay behind), every phase file and
+        the checkpoint's two files. The copy is assembled under a temporary name and renamed
+        into place, so a failed fork leaves no half-made run behind."""
+        import shutil
+
+        if (self.path / "result.json").is_file():
+            raise ValueError(f"{self.path} has finished; a fork continues a stopped run")
+        pid = lock_holder(self.path)
+        if pid is not None:
+            raise ValueError(f"{self.path}: a transfer (pid {pid}) is still writing it; stop it "
+                             "first")
+        if not self.state_path.is_file():
+            raise ValueError(f"{self.path} has no checkpoint yet: nothing to branch from")
+        state = read_json(self.state_path)
+        target = Path(dest)
+        if target.exists() and (not target.is_dir() or any(target.iterdir())):
+            raise FileExistsError(f"{target} already exists; a fork needs a new folder")
+        tmp = target.with_name(f".{target.name}.fork-tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        new = RunDir(tmp)
+        try:
+            new.phases_dir.mkdir(parents=True)
+            new.checkpoint_dir.mkdir()
+            atomic_write_json(new.config_path, {"format": FORMAT, **config})
+            with open(self.metrics_path, "rb") as f:
+                head = f.read(int(state["metrics_bytes"]))
+            if len(head) != int(state["metrics_bytes"]):
+                raise ValueError(f"{self.metrics_path} is shorter than its checkpoint says: "
+                                 "the run folder was modified")
+            atomic_write_bytes(new.metrics_path, head)
+            for file in sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].*")):
+                if file.suffix in (".json", ".npz"):
+                    shutil.copyfile(file, new.phases_dir / file.name)
+            for name in (state["policy"], state["baseline"]):
+                shutil.copyfile(self.checkpoint_dir / name, new.checkpoint_dir / name)
+            shutil.copyfile(self.state_path, new.state_path)
+            atomic_write_json(new.fork_path, {
+                "format": FORK_FORMAT, "parent": str(self.path.resolve()),
+                "step": state["step"], "phase": state["phase"],
+                "train_iters": state.get("train_iters"), "sim_episodes": state.get("sim_episodes"),
+                "changed": {k: [old, new_value] for k, (old, new_value) in changed.items()},
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+            if target.exists():
+                target.rmdir()
+            os.replace(tmp, target)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return RunDir(target)
+
 
 def run_folder_argument(text: str) -> RunDir:
     """argparse ``type=`` for a run folder that a command only reads: a path that is not a run
@@ -410,6 +480,7 @@ class RunStatus:
     recent: dict[str, float] | None
     metrics: list[dict[str, Any]] = field(default_factory=list, repr=False)   # every record
     trend: dict[str, Any] | None = None   # phase_trend() of the phase in progress
+    fork: dict[str, Any] | None = None    # fork.json of a run branched from another
 
     def to_json(self, phases: int = 0) -> dict[str, Any]:
         """The status as plain JSON, with the last ``phases`` rows of the phase table."""
@@ -424,7 +495,7 @@ class RunStatus:
                 "success_rate": None if ev is None else ev["success_rate"],
                 "success_rate_kind": None if ev is None else ev["kind"],
                 "phases_done": self.phases_done, "idle_s": self.idle_s, "recent": self.recent,
-                "trend": self.trend, "result": self.result,
+                "trend": self.trend, "result": self.result, "fork": self.fork,
                 "phase_table": self.phase_rows[-phases:] if phases > 0 else []}
 
 
@@ -469,8 +540,8 @@ def phase_table(phases: list[dict[str, Any]]) -> list[dict[str, Any]]:
 TRAINING_KINDS = ("train", "final_train")
 
 
-def phase_trend(metrics: list[dict[str, Any]], window: int = 500, least: int = 100
-                ) -> dict[str, Any] | None:
+def phase_trend(metrics: list[dict[str, Any]], window: int = 500, least: int = 100,
+                since_step: int = 0) -> dict[str, Any] | None:
     """How the last phase's training is going: the mean evaluated success and the mean success
     of the training batches over its first and its last ``window`` iterations (half the
     phase each while it is shorter than 2·``window``). None before ``least`` iterations.
@@ -478,12 +549,16 @@ def phase_trend(metrics: list[dict[str, Any]], window: int = 500, least: int = 1
     The two can part: NPG improves the sampled policy, an evaluation may use its mean (over
     the 3,800 iterations of phase 264 of ``reference_runs/door_sawyer_deps_v4``, its batches
     rose from 0.36 to 0.48 while its deterministic evaluations fell from 0.36 to 0.28). A
-    phase whose evaluations drift down is not getting closer to its check by training on."""
+    phase whose evaluations drift down is not getting closer to its check by training on.
+
+    Records before ``since_step`` are left out: a fork's phase in progress may have begun in
+    its parent, under other settings (its evaluations, say, with the policy's mean)."""
     if not metrics or metrics[-1].get("kind") not in TRAINING_KINDS:
         return None
     phase, stretch = metrics[-1].get("phase"), []
     for m in reversed(metrics):
-        if m.get("phase") != phase or m.get("kind") not in TRAINING_KINDS:
+        if (m.get("phase") != phase or m.get("kind") not in TRAINING_KINDS
+                or int(m.get("step", 0)) < since_step):
             break
         stretch.append(m)
     stretch.reverse()
@@ -564,6 +639,7 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
                 gone = (np.linalg.norm(1.0 - np.asarray(first["alpha"], dtype=np.float64))
                         - np.linalg.norm(1.0 - np.asarray(last["alpha"], dtype=np.float64)))
                 recent["distance"] = 3600.0 * float(gone) / dt
+    fork = run.fork_info()
     idle = None
     if run.metrics_path.is_file() and last is not None:
         idle = max(0.0, time.time() - run.metrics_path.stat().st_mtime)
@@ -571,4 +647,5 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
                      last=last, last_evaluation=evaluation, phase=phases[-1] if phases else None,
                      phases_done=sum(p.get("status") == "done" for p in phases),
                      phase_rows=phase_table(phases), idle_s=idle,
-                     recent=recent, metrics=metrics, trend=phase_trend(metrics))
+                     recent=recent, metrics=metrics, fork=fork,
+                     trend=phase_trend(metrics, since_step=int(fork["step"]) if fork else 0))

@@ -58,6 +58,13 @@ already reaches the phase's threshold (``eval_on_batch_success``). ``eval_determ
 samples the actions instead, as training does: NPG improves the sampled policy, and late in a
 hand-to-robot transfer its mean can get worse while the sampled policy gets better.
 
+Forks
+-----
+:func:`fork` (``herd fork RUN --out NEW --eval-deterministic false``) branches a stopped run
+at its last checkpoint into a new folder under changed settings, to try another protocol from
+where a long run has got to without losing or touching it. A fork's counts include its
+parent's; its ``fork.json`` names the parent, the step and the changes.
+
 Accounting
 ----------
 ``sim_episodes`` and ``env_steps`` count every simulated episode and env step: training
@@ -104,6 +111,11 @@ INITIAL_DIRECTIONS = ("sphere", "target")
 # Fields that change how fast or how long a run goes, not what it computes: they may differ
 # on resume (e.g. a larger max_iters to extend a finished budget).
 RUNTIME_FIELDS = ("max_iters", "workers", "envs_per_worker")
+# Fields a fork (:func:`fork`) keeps: the checkpointed policy, baseline and random state only
+# mean something under them. Everything else (the evaluation protocol, q, ξ, λ, the NPG step,
+# the batch size, ...) may change from the fork's first step on.
+FORK_FIXED = ("task", "robot", "method", "expert", "seed", "horizon", "policy_hidden",
+              "value_hidden", "scratch_init_log_std", "reward")
 _SEED_HIGH = 2**31 - 1
 
 
@@ -568,6 +580,40 @@ def _check_resume(run: RunDir, cfg: TransferConfig) -> None:
     if diff:
         raise ValueError(f"{run.path}: cannot resume with different settings ({', '.join(diff)}); "
                          f"only {', '.join(RUNTIME_FIELDS)} may change")
+
+
+def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
+    """Branch the stopped run ``parent`` at its last checkpoint into the new folder ``out``,
+    with ``changes`` to its settings (``eval_deterministic=False``, ``q=0.6``, ...): resuming
+    ``out`` goes on from the parent's last step under the new settings, and the parent is only
+    read, so both can go on side by side.
+
+    The fork keeps the parent's history (metrics up to the checkpoint, every phase, the
+    checkpoint), so its counts of episodes, iterations and run time include what the parent
+    spent to get there; ``out/fork.json`` says from where, at which step, and what changed.
+    Settings in :data:`FORK_FIXED` cannot change; every other value is checked as a new run's
+    would be, before anything is written."""
+    src = RunDir.read_only(parent)
+    saved = src.config()
+    alpha_dim_saved = saved.pop("alpha_dim", None)
+    names = {f.name for f in dataclasses.fields(TransferConfig)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise ValueError(f"unknown settings: {', '.join(unknown)}")
+    fixed = sorted(set(changes) & set(FORK_FIXED))
+    if fixed:
+        raise ValueError(f"a fork keeps {', '.join(fixed)} (the checkpoint's policy and random "
+                         "state depend on them); start a new run to change them")
+    base = TransferConfig.from_json(saved)
+    cfg = base.replace(**changes)          # validates every value
+    cfg.validate(alpha_dim_saved)
+    new_json = cfg.to_json()
+    old_json = {**TransferConfig.defaults(), **base.to_json()}
+    changed = {k: (old_json[k], new_json[k]) for k in changes if old_json[k] != new_json[k]}
+    config = {**saved, **{k: new_json[k] for k in changed}}
+    if alpha_dim_saved is not None:
+        config["alpha_dim"] = alpha_dim_saved
+    return src.branch(out, config, changed)
 
 
 def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bool = False,

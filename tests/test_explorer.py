@@ -7,6 +7,7 @@ episodes a few steps long, so that a Jacobian or a training iteration takes abou
 
 from __future__ import annotations
 
+import json
 import re
 import threading
 import time
@@ -591,6 +592,13 @@ def test_following_a_run_parses_only_what_changed(tmp_path: Path) -> None:
     other = tmp_path / "other"
     _write_run(other, 4, 3, 2)
     assert load_run(other, previous=third).metrics == load_run(other).metrics
+    assert "forked" not in third.markdown()
+    # a fork (herd fork) says where it branched from
+    (other / "fork.json").write_text(json.dumps({
+        "format": "herd-fork-v1", "parent": str(path), "step": 2, "phase": 1,
+        "changed": {"eval_deterministic": [True, False]}}))
+    assert ("forked from `run` in phase 1 (eval_deterministic True → False)"
+            in load_run(other).markdown())
 
 
 def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Path) -> None:

@@ -805,3 +805,92 @@ def test_mean_vs_sampled_names_what_touches_the_handle(dapg_expert):
     assert script.touch_counts([{"touched": set()}]) == "nothing; the palm in 0"
     with pytest.raises(ValueError, match="no evolving parts"):
         script.robot_parts(make_env("door", "adroit"))
+
+
+# -- forks --------------------------------------------------------------------------------------
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name != ".lock"}
+
+
+def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_path, npz_expert,
+                                                                          capsys):
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=12)
+    run(cfg, tmp_path / "full", sampler_factory=lambda c: FakeSampler())
+    run(cfg.replace(max_iters=5), tmp_path / "parent", sampler_factory=lambda c: FakeSampler())
+    parent = RunDir(tmp_path / "parent")
+    with open(parent.metrics_path, "ab") as f:   # a line a kill left uncommitted
+        f.write(parent.metrics_path.read_bytes().splitlines(keepends=True)[-1])
+    before = _files(parent.path)
+    state = json.loads(parent.state_path.read_text())
+
+    # unchanged settings: going on from the fork is going on from the parent
+    same = fork(parent.path, tmp_path / "same")
+    assert same.metrics_path.stat().st_size == state["metrics_bytes"]
+    run(cfg, same.path, resume=True, sampler_factory=lambda c: FakeSampler())
+    assert _no_timing(same.metrics()) == _no_timing(RunDir(tmp_path / "full").metrics())
+
+    # another evaluation protocol from the fork's first step on
+    info = fork(parent.path, tmp_path / "stoch", eval_deterministic=False, q=0.5).fork_info()
+    assert info is not None and info["step"] == state["step"] == len(_no_timing(
+        RunDir(tmp_path / "stoch").metrics()))
+    assert info["changed"] == {"eval_deterministic": [True, False], "q": [0.667, 0.5]}
+    assert info["parent"] == str(parent.path.resolve())
+    assert _files(parent.path) == before                   # the parent is only read
+    # before it has stepped, its last evaluation is the parent's, under the parent's protocol
+    assert "24 deterministic episodes; q = 0.667" in format_status(run_status(tmp_path / "stoch"))
+    fake = ModeRecordingSampler()
+    run(cfg.replace(eval_deterministic=False, q=0.5), tmp_path / "stoch", resume=True,
+        sampler_factory=lambda c: fake)
+    assert fake.modes[24] == {False}
+    stoch = RunDir(tmp_path / "stoch").metrics()
+    assert _no_timing(stoch[:info["step"]]) == _no_timing(parent.metrics()[:info["step"]])
+    assert stoch[-1]["train_iters"] == 12
+    # its status says where it came from, and labels the parent's last evaluation as the
+    # parent made it
+    assert cli_main(["status", str(tmp_path / "stoch")]) == 0
+    text = capsys.readouterr().out
+    assert (f"forked from {parent.path.resolve()} at step {info['step']:,} (phase "
+            f"{info['phase']}, 5 iterations): eval_deterministic True → False, q 0.667 → 0.5"
+            in text)
+    assert "24 stochastic episodes; q = 0.5" in text
+    st = run_status(tmp_path / "same")
+    assert "24 deterministic episodes; q = 0.667" in format_status(st)
+    assert run_status(parent.path).fork is None
+
+
+def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
+    from herd_core.transfer import fork
+
+    run(_fake_cfg(npz_expert, max_iters=3), tmp_path / "p", sampler_factory=lambda c: FakeSampler())
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "x").write_text("mine")
+    RunDir.create(tmp_path / "new", {**_fake_cfg(npz_expert).to_json(), "alpha_dim": D})
+    cases = [
+        (dict(parent=tmp_path / "p", out=tmp_path / "taken"), FileExistsError, "already exists"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", seed=3), ValueError, "a fork keeps seed"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", horizon=10), ValueError, "keeps horizon"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", q=1.5), ValueError, "q must lie"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", n_perturbations=39), ValueError,
+         "n_perturbations = 39 < D = 40"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", colour=1), ValueError, "unknown settings"),
+        (dict(parent=tmp_path / "new", out=tmp_path / "a"), ValueError, "no checkpoint yet"),
+        (dict(parent=tmp_path / "nothing", out=tmp_path / "a"), FileNotFoundError, "no config.json"),
+    ]
+    for kw, error, match in cases:
+        with pytest.raises(error, match=match):
+            fork(kw.pop("parent"), kw.pop("out"), **kw)
+    with RunDir(tmp_path / "p").lock(), pytest.raises(ValueError, match="still writing it"):
+        fork(tmp_path / "p", tmp_path / "a")
+    assert not (tmp_path / "a").exists() and not list(tmp_path.glob(".*fork-tmp"))
+    assert (tmp_path / "taken" / "x").read_text() == "mine"
+    # the command: one line each way
+    assert cli_main(["fork", str(tmp_path / "p"), "--out", str(tmp_path / "a"),
+                     "--eval-episodes", "0"]) == 2
+    assert "eval_episodes must be >= 1" in capsys.readouterr().err
+    assert cli_main(["fork", str(tmp_path / "p"), "--out", str(tmp_path / "a"),
+                     "--eval-episodes", "48"]) == 0
+    out = capsys.readouterr().out
+    assert "eval_episodes 24 → 48" in out and f"herd transfer --out {tmp_path / 'a'} --resume" in out
