@@ -585,11 +585,13 @@ def _evaluation_kind(config: dict) -> str:
 
 def _settings_at(st, record: dict) -> dict:
     """The run's settings when ``record`` was written: in a fork, a record from before the
-    fork step was written by the parent, under the settings the fork changed."""
-    f = st.fork
-    if f is None or int(record.get("step", 0)) >= int(f.get("step", 0)):
-        return st.config
-    return {**st.config, **{k: old for k, (old, _) in f.get("changed", {}).items()}}
+    fork step was written by the parent, under the settings the fork changed (and so on up a
+    chain of forks)."""
+    settings, f, step = dict(st.config), st.fork, int(record.get("step", 0))
+    while f is not None and step < int(f.get("step", 0)):
+        settings.update({k: old for k, (old, _) in f.get("changed", {}).items()})
+        f = f.get("parent_fork")
+    return settings
 
 
 def _count_lines(st, lines: list[str], transfer: bool) -> None:

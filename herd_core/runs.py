@@ -397,7 +397,10 @@ class RunDir:
                 "step": state["step"], "phase": state["phase"],
                 "train_iters": state.get("train_iters"), "sim_episodes": state.get("sim_episodes"),
                 "changed": {k: [old, new_value] for k, (old, new_value) in changed.items()},
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                # a fork of a fork: the records before the parent's own fork step were
+                # written under the grandparent's settings
+                "parent_fork": self.fork_info()})
             if target.exists():
                 target.rmdir()
             os.replace(tmp, target)

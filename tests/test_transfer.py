@@ -859,6 +859,13 @@ def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_p
     st = run_status(tmp_path / "same")
     assert "24 deterministic episodes; q = 0.667" in format_status(st)
     assert run_status(parent.path).fork is None
+    # a fork of the fork, before it steps: its last evaluation is still the grandparent's
+    grand = fork(tmp_path / "stoch", tmp_path / "grand", q=0.6)
+    assert grand.fork_info()["parent_fork"]["changed"]["q"] == [0.667, 0.5]   # type: ignore[index]
+    assert "24 stochastic episodes; q = 0.5" in format_status(run_status(grand.path))
+    RunDir(grand.path).truncate_metrics(len(b"".join(
+        grand.metrics_path.read_bytes().splitlines(keepends=True)[:info["step"]])))
+    assert "24 deterministic episodes; q = 0.667" in format_status(run_status(grand.path))
 
 
 def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
