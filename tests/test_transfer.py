@@ -901,3 +901,35 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
                      "--eval-episodes", "48"]) == 0
     out = capsys.readouterr().out
     assert "eval_episodes 24 → 48" in out and f"herd transfer --out {tmp_path / 'a'} --resume" in out
+
+
+def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
+    script = _reference_runs_script("scene_difficulty")
+    assert [round(n, 6) for n in script.alike_counts(0.5, 8, 2)] == [2.0, 4.0, 2.0]
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D})
+    run_dir.write_phase(1, {"phase": 1, "status": "training", "alpha_start": [0.0] * D,
+                            "target": [0.25] * D})
+    policy = GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0)
+    run_dir.save_checkpoint(3, {"train_iters": 3, "metrics_bytes": 0}, policy,
+                            {"w": np.zeros(1)})
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*"))
+    assert script.main([str(tmp_path / "r"), "--episodes", "2", "--repeats", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "on phase 1's robot (‖α‖/‖1‖ 0.250), scenes 5000–5001" in lines[0]
+    assert lines[1].strip() == ("sampled actions: success 0.000 over 4 episodes; mean actions: "
+                                "0 of 2 scenes")
+    assert lines[2].strip() == "scenes by sampled successes out of 2: 0: 2, 1: 0, 2: 0"
+    # both scenes never succeed: their doors are two of gymnasium's random positions
+    assert re.fullmatch(r"mean actions, the half of the scenes with the door nearer \(y < "
+                        r"0\.\d{3} m\): 0 of 1; the further half: 0 of 1", lines[4].strip())
+    m = re.search(r"2 scenes that never succeed: door frame at x ([-+.\d]+), y ([.\d]+), "
+                  r"z ([.\d]+) m", lines[5])
+    assert m and -0.3 <= float(m[1]) <= -0.2 and 0.25 <= float(m[2]) <= 0.35
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--repeats", "0"])
+    assert "--repeats >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--phase", "1"])
+    assert "phase 1 of" in capsys.readouterr().err
