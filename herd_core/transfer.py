@@ -608,7 +608,7 @@ def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
     cfg = base.replace(**changes)          # validates every value
     cfg.validate(alpha_dim_saved)
     new_json = cfg.to_json()
-    old_json = {**TransferConfig.defaults(), **base.to_json()}
+    old_json = base.to_json()
     changed = {k: (old_json[k], new_json[k]) for k in changes if old_json[k] != new_json[k]}
     config = {**saved, **{k: new_json[k] for k in changed}}
     if alpha_dim_saved is not None:
