@@ -120,10 +120,11 @@ class RunView:
                 f"{c.get('robot', '?')}, {len(self.phases)} phases, {episodes} episodes, "
                 f"{iters} NPG iterations, {status}")
         if self.fork is not None:
+            from herd_core.runs import fork_changes_text
+
             f = self.fork
-            changes = ", ".join(f"{k} {old} → {new}" for k, (old, new) in f.get("changed", {}).items())
             text += (f"; forked from `{Path(str(f.get('parent'))).name}` in phase {f.get('phase')}"
-                     f" ({changes or 'no settings changed'})")
+                     f" ({fork_changes_text(f)})")
         return text
 
     def _count(self, rate: float) -> str:

@@ -220,10 +220,11 @@ def _fork_run(args: argparse.Namespace) -> int:
         new = fork(args.run, args.out, **_overrides(args))
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         raise CLIError(str(e)) from None
+    from herd_core.runs import fork_changes_text
+
     info = new.fork_info() or {}
-    changes = ", ".join(f"{k} {old} → {value}" for k, (old, value) in info["changed"].items())
     print(f"{new.path}: fork of {info['parent']} at step {info['step']:,} (phase "
-          f"{info['phase']}); {changes or 'no settings changed'}. Go on with: herd transfer "
+          f"{info['phase']}); {fork_changes_text(info)}. Go on with: herd transfer "
           f"--out {new.path} --resume")
     return 0
 
@@ -506,11 +507,12 @@ def format_status(st, phases: int = 0) -> str:
         return head + "\n  no step recorded yet"
     lines = [head]
     if st.fork is not None:
+        from herd_core.runs import fork_changes_text
+
         f = st.fork
-        changes = ", ".join(f"{k} {old} → {new}" for k, (old, new) in f.get("changed", {}).items())
         lines.append(f"  forked from {f.get('parent')} at step {f.get('step'):,} (phase "
                      f"{f.get('phase')}, {f.get('train_iters') or 0:,} iterations): "
-                     f"{changes or 'no settings changed'}")
+                     f"{fork_changes_text(f)}")
     if transfer:
         lines += _transfer_lines(st)
     elif last.get("curriculum_stage") is not None:

@@ -340,6 +340,24 @@ class RunDir:
                             f"{state.get('train_iters')} NPG iterations)")
         raise FileNotFoundError(f"{self.checkpoint_dir}: the checkpoint kept changing; try again")
 
+    def phase_policy(self, phase: int | None = None
+                     ) -> tuple[GaussianMLPPolicy, str, dict[str, Any]]:
+        """(policy, what it is, phase record) to replay: the newest policy (:meth:`latest_policy`)
+        with the newest phase's record, or with ``phase`` the policy that ended that phase and
+        its record. ValueError when there is no such phase or it saved no policy."""
+        if phase is None:
+            files = self.phase_files()
+            if not files:
+                raise ValueError(f"{self.path} has no phase yet")
+            policy, what = self.latest_policy()
+            return policy, what, read_json(files[-1])
+        record_file = self.phases_dir / f"{phase:04d}.json"
+        policy_file = self.phases_dir / f"{phase:04d}.npz"
+        if not record_file.is_file() or not policy_file.is_file():
+            raise ValueError(f"phase {phase} of {self.path} has no record or saved no policy")
+        return (GaussianMLPPolicy.load(policy_file), f"the policy that ended phase {phase}",
+                read_json(record_file))
+
     def write_result(self, result: Mapping[str, Any], policy: GaussianMLPPolicy) -> None:
         atomic_save_policy(self.path / "policy.npz", policy)
         atomic_write_json(self.path / "result.json", dict(result))
@@ -408,6 +426,12 @@ class RunDir:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return RunDir(target)
+
+
+def fork_changes_text(fork: Mapping[str, Any]) -> str:
+    """"eval_deterministic True → False, q 0.667 → 0.5": what a fork.json changed."""
+    changes = ", ".join(f"{k} {old} → {new}" for k, (old, new) in fork.get("changed", {}).items())
+    return changes or "no settings changed"
 
 
 def run_folder_argument(text: str) -> RunDir:

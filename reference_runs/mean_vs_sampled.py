@@ -23,8 +23,7 @@ from herd_core.assembly.parameters import body_parts
 from herd_core.env import make_env
 from herd_core.evaluation import rate_text, run_episode
 from herd_core.mujoco_warnings import route_mujoco_warnings
-from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import phase_robot, read_json, run_folder_argument
+from herd_core.runs import phase_robot, run_folder_argument
 from herd_core.tasks.base import SUCCESS_STEPS
 from herd_core.tasks.door import OPEN_ANGLE
 
@@ -104,19 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = run.config()
     if cfg.get("task") != "door":
         p.error(f"{run.path} is a {cfg.get('task')} run; this reads the door's handle and hinge")
-    phases = run.phases()
-    if args.phase is None:
-        if not phases:
-            p.error(f"{run.path} has no phase yet")
-        policy, what = run.latest_policy()
-        alpha, where = phase_robot(phases[-1]), f"phase {phases[-1]['phase']}'s robot"
-    else:
-        record_file = run.phases_dir / f"{args.phase:04d}.json"
-        policy_file = run.phases_dir / f"{args.phase:04d}.npz"
-        if not record_file.is_file() or not policy_file.is_file():
-            p.error(f"phase {args.phase} of {run.path} has no record or saved no policy")
-        policy, what = GaussianMLPPolicy.load(policy_file), f"the policy that ended phase {args.phase}"
-        alpha, where = phase_robot(read_json(record_file)), f"phase {args.phase}'s robot"
+    try:
+        policy, what, record = run.phase_policy(args.phase)
+    except ValueError as e:
+        p.error(str(e))
+    alpha, where = phase_robot(record), f"phase {record['phase']}'s robot"
     env = make_env("door", cfg["robot"], alpha=alpha)
     parts = robot_parts(env)
     unknown = sorted(set(args.no_contact) - set(parts.values()))

@@ -24,8 +24,7 @@ import numpy as np
 from herd_core.env import make_env
 from herd_core.evaluation import run_episode
 from herd_core.mujoco_warnings import route_mujoco_warnings
-from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import phase_robot, read_json, run_folder_argument
+from herd_core.runs import phase_robot, run_folder_argument
 from herd_core.tasks.base import SUCCESS_STEPS
 
 
@@ -51,19 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = run.config()
     if cfg.get("task") != "door":
         p.error(f"{run.path} is a {cfg.get('task')} run; this reads the door's position")
-    phases = run.phases()
-    if not phases:
-        p.error(f"{run.path} has no phase yet")
-    if args.phase is None:
-        policy, what = run.latest_policy()
-        record = phases[-1]
-    else:
-        record_file = run.phases_dir / f"{args.phase:04d}.json"
-        policy_file = run.phases_dir / f"{args.phase:04d}.npz"
-        if not record_file.is_file() or not policy_file.is_file():
-            p.error(f"phase {args.phase} of {run.path} has no record or saved no policy")
-        policy, what = GaussianMLPPolicy.load(policy_file), f"the policy that ended phase {args.phase}"
-        record = read_json(record_file)
+    try:
+        policy, what, record = run.phase_policy(args.phase)
+    except ValueError as e:
+        p.error(str(e))
     alpha = phase_robot(record)
     env = make_env("door", cfg["robot"], alpha=alpha)
     seeds = args.seed + np.arange(args.episodes)
