@@ -10,6 +10,7 @@ How actions reach the robot: :mod:`herd_core.control`.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -24,6 +25,22 @@ from herd_core.control import GRASP_ACTUATORS, AdroitArmKinematics, EndEffectorC
 from herd_core.tasks import FRAME_SKIP, HORIZON, make_task
 
 REWARDS = ("sparse", "dense")
+
+
+@dataclass(frozen=True)
+class ArmTracking:
+    """The ADROIT arm's command against where the robot has the wrist, both as ADROIT arm
+    coordinates (``task.arm_joints`` order, slides in m, hinges in rad).
+
+    ``asked`` is where the source robot's arm servos would have come to rest for the last
+    action (its ranges clip it; ``at_limit`` marks the entries they clipped), ``reached`` the
+    effective coordinates of the wrist's pose now, which is what the observation holds. Their
+    difference is how far the robot arm lags the ADROIT arm's command: contact, reach or the
+    virtual confinement."""
+
+    asked: np.ndarray
+    reached: np.ndarray
+    at_limit: np.ndarray
 
 
 class HerdEnv(gym.Env):
@@ -51,6 +68,7 @@ class HerdEnv(gym.Env):
         self._np_random, _ = seeding.np_random(seed)
         self._steps = 0
         self._scene: dict[str, np.ndarray] = {}
+        self._arm_asked: np.ndarray | None = None
         self._renderer = None
         if alpha is not None:
             self.set_alpha(alpha)
@@ -151,6 +169,7 @@ class HerdEnv(gym.Env):
             self._set_start(options["start"])
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
+        self._arm_asked = None
         return self._observe(), {"scene": {k: v.copy() for k, v in self._scene.items()}}
 
     def hand_qpos(self) -> np.ndarray:
@@ -166,6 +185,22 @@ class HerdEnv(gym.Env):
         src = self._arm_source_range
         q = np.where(self._arm_servo, (load - self._arm_gain * ctrl) / self._arm_bias, ctrl)
         return np.minimum(np.maximum(q, src[:, 0]), src[:, 1])
+
+    def arm_tracking(self) -> ArmTracking:
+        """What the last action asked of the ADROIT arm and where the robot has the wrist now
+        (:class:`ArmTracking`). Only on an evolved robot: the ADROIT hand alone moves its own
+        arm joints (``hand_qpos``)."""
+        if self.controller is None:
+            raise ValueError("the ADROIT hand alone has no robot arm to track its arm command; "
+                             "read its arm joints with hand_qpos()")
+        if self._arm_asked is None:
+            raise ValueError("no action has been applied since the last reset")
+        src = self._arm_source_range
+        asked = self._arm_asked.copy()
+        return ArmTracking(asked=asked,
+                           reached=self.controller.effective_arm_q(self.data, self._forearm,
+                                                                   self._wrist_shift),
+                           at_limit=(asked <= src[:, 0]) | (asked >= src[:, 1]))
 
     def action_for_targets(self, q: np.ndarray) -> np.ndarray:
         """The (unclipped) action whose servos come to rest at hand joint values ``q``
@@ -232,6 +267,7 @@ class HerdEnv(gym.Env):
         if self.controller is None:
             return
         arm_cmd = self._arm_rest(q_cmd[self._arm_slice], d.qfrc_bias[self._arm_dadr])
+        self._arm_asked = arm_cmd
         arm_rng = m.jnt_range[self._adroit_arm_jnt]
         arm_servo = np.minimum(np.maximum(arm_cmd, arm_rng[:, 0]), arm_rng[:, 1])
         d.ctrl[self._robot_act] = self.controller.joint_targets(

@@ -25,12 +25,7 @@ from herd_core.evaluation import rate_text, run_episode
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.runs import phase_robot, run_folder_argument
 from herd_core.tasks.base import SUCCESS_STEPS
-from herd_core.tasks.door import OPEN_ANGLE
-
-# The latch joint's range is 0–1.8 rad; past this the hand has clearly turned the handle.
-HANDLE_TURNED = 0.5
-# The dense reward's first bonus: the door has started to swing.
-DOOR_MOVED = 0.2
+from herd_core.tasks.door import DOOR_MOVED, HANDLE_TURNED, OPEN_ANGLE
 
 
 def robot_parts(env) -> dict[int, str]:

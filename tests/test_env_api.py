@@ -64,3 +64,29 @@ def test_herd_export(tmp_path, capsys):
     assert herd_main(["export", "--task", "door", "--robot", "ur5", "--alpha", "0",
                       "--out", str(out)]) == 2
     assert "valid robots" in capsys.readouterr().err
+
+
+def test_arm_tracking_reports_the_arm_command_against_the_wrist():
+    env = herd_core.make_env("door", "sawyer", alpha=0.5)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="no action has been applied"):
+        env.arm_tracking()
+    for _ in range(40):
+        obs, *_ = env.step(np.zeros(28))
+    held = env.arm_tracking()
+    assert held.asked.shape == held.reached.shape == (len(env.task.arm_joints),)
+    # the door observation drops ARTz and then holds the wrist's ARRx/y/z: the same numbers
+    assert np.array_equal(obs[:3], held.reached[1:])
+    # a held command is followed, within a few cm / 0.05 rad, and no entry is at its range's end
+    assert np.abs(held.reached - held.asked).max() < 0.05 and not held.at_limit.any()
+    for _ in range(5):
+        env.step(np.r_[np.ones(4), np.zeros(24)])
+    pushed = env.arm_tracking()
+    assert pushed.at_limit.all() and np.array_equal(pushed.asked, [0.5, 0.75, 0.75, 2.0])
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="no action has been applied"):
+        env.arm_tracking()
+    hand = herd_core.make_env("door", "adroit")
+    hand.step(np.zeros(28))
+    with pytest.raises(ValueError, match="ADROIT hand alone"):
+        hand.arm_tracking()

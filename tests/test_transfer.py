@@ -923,8 +923,18 @@ def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
     # both scenes never succeed: their doors are two of gymnasium's random positions
     assert re.fullmatch(r"mean actions, the half of the scenes with the door nearer \(y < "
                         r"0\.\d{3} m\): 0 of 1; the further half: 0 of 1", lines[4].strip())
+    # how the mean actions drove the arm, per half: a random policy turns no handle
+    for half, at in (("nearer", 5), ("further", 10)):
+        assert re.fullmatch(rf"mean actions, {half} half: handle turned in 0 of 1; palm − handle "
+                            r"at the end, median \([-+.\d]+, [-+.\d]+, [-+.\d]+\) cm",
+                            lines[at].strip())
+        assert [line.split(":")[0].strip() for line in lines[at + 1:at + 5]] == \
+            ["ARTz", "ARRx", "ARRy", "ARRz"]
+        assert all(re.search(r"asked [-+.\d]+ to [-+.\d]+, at its range's end in \d+ % of "
+                             r"steps, reached − asked [-+.\d]+ \(medians\)", line)
+                   for line in lines[at + 1:at + 5])
     m = re.search(r"2 scenes that never succeed: door frame at x ([-+.\d]+), y ([.\d]+), "
-                  r"z ([.\d]+) m", lines[5])
+                  r"z ([.\d]+) m", lines[15])
     assert m and -0.3 <= float(m[1]) <= -0.2 and 0.25 <= float(m[2]) <= 0.35
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
     with pytest.raises(SystemExit):

@@ -10,6 +10,11 @@ import numpy as np
 from herd_core.tasks.base import StepResult, Task, sparse_reward
 
 OPEN_ANGLE = 1.35  # hinge angle (rad) counted as open, as in gymnasium-robotics
+# For reports of how far an episode got: the latch's range is 0–1.8 rad, and past this the hand
+# has clearly turned the handle; past DOOR_MOVED the door has started to swing (the dense
+# reward's first bonus).
+HANDLE_TURNED = 0.5
+DOOR_MOVED = 0.2
 
 
 class DoorTask(Task):
