@@ -238,8 +238,10 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", type=Path,
                    help="DAPG pickle or herd .npz (required unless --run)")
     p.add_argument("--alpha",
-                   help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file "
-                   "(default 0, or with --run the run's robot)")
+                   help="0 (source), 1 (target), a number a (α = a·1), or a .json/.npy file; "
+                   "a run's phases/NNNN.json is that phase's robot, so --run R --phase A --alpha "
+                   "R/phases/B.json plays phase A's policy on phase B's robot (default 0, or "
+                   "with --run the run's robot)")
     p.add_argument("--run", type=Path,
                    help="a transfer run folder (may be running): its task and robot, its newest "
                    "policy (the last checkpoint, or policy.npz once finished) on the robot it "
@@ -264,9 +266,15 @@ def parse_alpha(text: str, dim: int):
             alpha = np.load(path, allow_pickle=False)
         else:
             data = json.loads(path.read_text())
-            # a bare list, or a record holding one (a phases/NNNN.json, a metrics line)
+            # a bare list, or a record holding one: a metrics line's "alpha", or a
+            # phases/NNNN.json's robot (where it ended, or its target while it trains)
             if isinstance(data, dict):
-                data = data.get("alpha", data.get("alpha_end"))
+                from herd_core.runs import phase_robot
+
+                keys = ("alpha", "alpha_end", "target", "alpha_start")
+                if not any(data.get(k) is not None for k in keys):
+                    raise CLIError(f"{path} holds none of {', '.join(keys)}")
+                data = data["alpha"] if data.get("alpha") is not None else phase_robot(data)
             alpha = np.asarray(data, dtype=np.float64)
     else:
         try:

@@ -9,7 +9,7 @@ mean a policy that succeeds 3 times in 10 on every scene, or one that always suc
 scenes and never on others. Only the second points at the robot (a door position the current
 robot cannot reach or work) rather than at the evaluation's noise. It uses a run's newest
 checkpoint on the robot it is training on, or with ``--phase N`` the policy that ended phase N
-on that phase's robot, and writes nothing, so it can run beside the live transfer.
+on that phase's robot (``--on-phase B``: on phase B's robot instead), and writes nothing, so it can run beside the live transfer.
 
 For the two halves it also reports, from the mean-action episodes, whether the handle turned,
 how often the ADROIT arm command sat at the end of its range, how far each arm coordinate was
@@ -32,7 +32,7 @@ import numpy as np
 from herd_core.env import HerdEnv, make_env
 from herd_core.evaluation import run_episode
 from herd_core.mujoco_warnings import route_mujoco_warnings
-from herd_core.runs import phase_robot, run_folder_argument
+from herd_core.runs import phase_robot, read_json, run_folder_argument
 from herd_core.tasks.base import SUCCESS_STEPS
 from herd_core.tasks.door import HANDLE_TURNED
 
@@ -86,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=4, help="sampled episodes per scene (default 4)")
     p.add_argument("--seed", type=int, default=5000, help="the first scene's seed")
     p.add_argument("--phase", type=int, help="the policy that ended this phase, on its robot")
+    p.add_argument("--on-phase", type=int, metavar="B",
+                   help="play on phase B's robot instead: whether a failure is the policy's or "
+                        "the robot's (a policy that served a scene on its own robot, tried on "
+                        "a later one, and the reverse)")
     args = p.parse_args(argv)
     if args.episodes < 2 or args.repeats < 1:
         p.error("need --episodes >= 2 and --repeats >= 1")
@@ -98,6 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         policy, what, record = run.phase_policy(args.phase)
     except ValueError as e:
         p.error(str(e))
+    if args.on_phase is not None:
+        robot_file = run.phases_dir / f"{args.on_phase:04d}.json"
+        if not robot_file.is_file():
+            p.error(f"--on-phase: phase {args.on_phase} of {run.path} has no record")
+        record = read_json(robot_file)
     alpha = phase_robot(record)
     env = make_env("door", cfg["robot"], alpha=alpha)
     seeds = args.seed + np.arange(args.episodes)

@@ -542,6 +542,16 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
                      str(run.checkpoint_dir / state["policy"]), "--alpha", str(target),
                      "--episodes", "2", "--seed", "5", "--json"]) == 0
     assert json.loads(capsys.readouterr().out) == by_run
+    # a phase record as --alpha is that phase's robot (its target while it trains)
+    phase_file = sorted((out / "phases").glob("*.json"))[-1]
+    assert "alpha_end" not in json.loads(phase_file.read_text())
+    assert cli_main(["eval", "--run", str(out), "--alpha", str(phase_file),
+                     "--episodes", "2", "--seed", "5", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == by_run
+    (tmp_path / "other.json").write_text('{"phase": 3}')
+    assert cli_main(["eval", "--run", str(out), "--alpha", str(tmp_path / "other.json"),
+                     "--episodes", "1"]) == 2
+    assert "holds none of alpha, alpha_end, target, alpha_start" in capsys.readouterr().err
     assert cli_main(["eval", "--run", str(out), "--alpha", "0.5", "--policy", str(dapg_expert),
                      "--episodes", "1"]) == 0
     assert f"{dapg_expert} on α = 0.5 (‖α‖/‖1‖ 0.500)" in capsys.readouterr().out
@@ -937,6 +947,15 @@ def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
                   r"z ([.\d]+) m", lines[15])
     assert m and -0.3 <= float(m[1]) <= -0.2 and 0.25 <= float(m[2]) <= 0.35
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
+    # the same policy on another phase's robot
+    run_dir.write_phase(2, {"phase": 2, "status": "training", "alpha_start": [0.25] * D,
+                            "target": [0.5] * D})
+    assert script.main([str(tmp_path / "r"), "--episodes", "2", "--repeats", "1",
+                        "--on-phase", "1"]) == 0
+    assert "on phase 1's robot (‖α‖/‖1‖ 0.250)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--on-phase", "9"])
+    assert "--on-phase: phase 9 of" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         script.main([str(tmp_path / "r"), "--repeats", "0"])
     assert "--repeats >= 1" in capsys.readouterr().err
