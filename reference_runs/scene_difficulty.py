@@ -139,6 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  mean actions, the half of the scenes with the door nearer (y < "
           f"{np.median(doors[:, 1]):.3f} m): {int(mean[near].sum())} of {int(near.sum())}; "
           f"the further half: {int(mean[~near].sum())} of {int((~near).sum())}")
+    # Under the sparse reward a half whose episodes never succeed gives NPG nothing to follow:
+    # how many of its sampled episodes do succeed is how much training signal it has.
+    print(f"  sampled actions, nearer half: {int(sampled[:, near].sum())} of "
+          f"{sampled[:, near].size} episodes; further half: {int(sampled[:, ~near].sum())} of "
+          f"{sampled[:, ~near].size}")
     for half, mask in (("nearer", near), ("further", ~near)):
         lines = arm_summary(env.task.arm_joints, [t for t, m in zip(traces, mask, strict=True) if m])
         print(f"  mean actions, {half} half: {lines[0]}")

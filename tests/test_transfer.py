@@ -933,8 +933,9 @@ def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
     # both scenes never succeed: their doors are two of gymnasium's random positions
     assert re.fullmatch(r"mean actions, the half of the scenes with the door nearer \(y < "
                         r"0\.\d{3} m\): 0 of 1; the further half: 0 of 1", lines[4].strip())
+    assert lines[5].strip() == "sampled actions, nearer half: 0 of 2 episodes; further half: 0 of 2"
     # how the mean actions drove the arm, per half: a random policy turns no handle
-    for half, at in (("nearer", 5), ("further", 10)):
+    for half, at in (("nearer", 6), ("further", 11)):
         assert re.fullmatch(rf"mean actions, {half} half: handle turned in 0 of 1; palm − handle "
                             r"at the end, median \([-+.\d]+, [-+.\d]+, [-+.\d]+\) cm",
                             lines[at].strip())
@@ -944,7 +945,7 @@ def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
                              r"steps, reached − asked [-+.\d]+ \(medians\)", line)
                    for line in lines[at + 1:at + 5])
     m = re.search(r"2 scenes that never succeed: door frame at x ([-+.\d]+), y ([.\d]+), "
-                  r"z ([.\d]+) m", lines[15])
+                  r"z ([.\d]+) m", lines[16])
     assert m and -0.3 <= float(m[1]) <= -0.2 and 0.25 <= float(m[2]) <= 0.35
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
     # the same policy on another phase's robot
