@@ -9,6 +9,9 @@ without training, their policy *is* the third-party DAPG expert, and third-party
 never part of this repository (the explorer replays the run's expert file for them,
 ``app.runview.RunView.phase_policy``). Everything else in a run is herd's own output.
 
+A fork names its parent by the path it ran beside (``fork.json``); where the parent, or a
+parent's parent, is kept in the same folder, the copy names that copy instead.
+
 It refuses a run that a transfer is still writing (its metrics would run past the commit
 point), and a run whose resumable checkpoint is still the expert itself.
 """
@@ -24,7 +27,7 @@ import numpy as np
 
 from herd_core.assets import dapg_policy_path
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import lock_holder, read_json
+from herd_core.runs import atomic_write_json, lock_holder, read_json
 from herd_core.transfer import load_policy
 
 HERE = Path(__file__).resolve().parent
@@ -57,9 +60,26 @@ def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int
             dropped += 1
         else:
             kept += 1
+    relink_parents(tmp / "fork.json", dest.parent)
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
     return kept, dropped
+
+
+def relink_parents(fork_file: Path, into: Path) -> None:
+    """A fork names its parent by the path it ran beside; where the parent (or a grandparent)
+    is kept in ``into`` under its own name, point the record at that copy instead, so that the
+    copies read as one lineage after the machine they ran on is gone."""
+    if not fork_file.is_file():
+        return
+    info = read_json(fork_file)
+    level = info
+    while level:
+        kept = into / Path(level["parent"]).name
+        if (kept / "config.json").is_file():
+            level["parent"] = str(kept.resolve())
+        level = level.get("parent_fork")
+    atomic_write_json(fork_file, info)
 
 
 def main(argv: list[str] | None = None) -> int:

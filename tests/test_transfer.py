@@ -19,7 +19,14 @@ import pytest
 from herd_core.cli import format_phase_rows, format_status, lagging_parameters
 from herd_core.cli import main as cli_main
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir, phase_table, phase_trend, progress_milestones, run_status
+from herd_core.runs import (
+    RunDir,
+    phase_table,
+    phase_trend,
+    progress_milestones,
+    read_json,
+    run_status,
+)
 from herd_core.sampler import Batch, Trajectory
 from herd_core.transfer import TransferConfig, run
 
@@ -659,6 +666,21 @@ def test_snapshot_keeps_a_resumable_run_without_the_third_party_expert(tmp_path,
     assert not (copy / ".lock").exists() and not (copy / "phases" / "0099.npz").exists()
     assert sorted(p.name for p in (copy / "phases").glob("*.npz")) == [p.name for p in phases]
     assert (copy / "metrics.jsonl").read_bytes() == (out / "metrics.jsonl").read_bytes()
+    # a fork of it, kept beside the kept parent, names the parent's copy; a parent that is
+    # not kept stays named as it was
+    from herd_core.transfer import fork
+
+    fork(out, tmp_path / "child", eval_episodes=2)
+    assert snapshot.main([str(tmp_path / "child"), "--expert", str(dapg_expert),
+                          "--into", str(into)]) == 0
+    assert read_json(into / "child" / "fork.json")["parent"] == str(copy.resolve())
+    assert read_json(tmp_path / "child" / "fork.json")["parent"] == str(out.resolve())
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    assert snapshot.main([str(tmp_path / "child"), "--expert", str(dapg_expert),
+                          "--into", str(elsewhere)]) == 0
+    assert read_json(elsewhere / "child" / "fork.json")["parent"] == str(out.resolve())
+    capsys.readouterr()
     # the copy resumes, and goes on exactly as the original does
     for run_dir in (out, copy):
         assert cli_main(["transfer", "--out", str(run_dir), "--resume", "--workers", "0",
