@@ -9,7 +9,8 @@ mean a policy that succeeds 3 times in 10 on every scene, or one that always suc
 scenes and never on others. Only the second points at the robot (a door position the current
 robot cannot reach or work) rather than at the evaluation's noise. It uses a run's newest
 checkpoint on the robot it is training on, or with ``--phase N`` the policy that ended phase N
-on that phase's robot (``--on-phase B``: on phase B's robot instead), and writes nothing, so it can run beside the live transfer.
+on that phase's robot (``--on-phase B``: on phase B's robot instead), and writes nothing, so
+it can run beside the live transfer.
 
 For the two halves it also reports, from the mean-action episodes, whether the handle turned,
 how often the ADROIT arm command sat at the end of its range, how far each arm coordinate was
