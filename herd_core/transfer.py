@@ -159,6 +159,9 @@ class TransferConfig(JsonConfig):
     policy_hidden: tuple[int, ...] = (32, 32)   # scratch policy
     value_hidden: tuple[int, ...] = (32, 32)    # value baseline
     scratch_init_log_std: float = 0.0
+    # NPG keeps log_std at or above this after every update (mjrl's floor, the DAPG experts'
+    # own). Raised in a fork, every action's exploration noise is lifted to it at once.
+    min_log_std: float = -3.0
     reward: str = "sparse"           # training reward; scratch may use "dense"
     # -- evaluation protocol --
     eval_episodes: int = 24
@@ -203,6 +206,8 @@ class TransferConfig(JsonConfig):
         need(self.batch_episodes >= 1, f"batch_episodes must be >= 1, got {self.batch_episodes}")
         need(1 <= self.horizon <= HORIZON, f"horizon must be in 1..{HORIZON}, got {self.horizon}")
         need(self.step_size > 0, f"step_size must be > 0, got {self.step_size}")
+        need(bool(np.isfinite(self.min_log_std)) and self.min_log_std <= 0,
+             f"min_log_std must be a finite number <= 0 (std <= 1), got {self.min_log_std}")
         need(0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "gamma and gae_lambda must lie in [0, 1]")
         need(len(self.policy_hidden) >= 1 and min(self.policy_hidden) >= 1, "bad policy_hidden")
         need(len(self.value_hidden) >= 1 and min(self.value_hidden) >= 1, "bad value_hidden")
@@ -582,6 +587,17 @@ def _check_resume(run: RunDir, cfg: TransferConfig) -> None:
                          f"only {', '.join(RUNTIME_FIELDS)} may change")
 
 
+def with_log_std_floor(policy: GaussianMLPPolicy, floor: float) -> GaussianMLPPolicy:
+    """``policy`` with NPG's clamp at ``floor``, its log_std lifted to it where below. A
+    policy that already has that floor is returned as it is (the DAPG expert stays the
+    expert bit for bit)."""
+    if policy.min_log_std == floor:
+        return policy
+    policy.min_log_std = float(floor)
+    policy.log_std = np.maximum(policy.log_std, floor)
+    return policy
+
+
 def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
     """Branch the stopped run ``parent`` at its last checkpoint into the new folder ``out``,
     with ``changes`` to its settings (``eval_deterministic=False``, ``q=0.6``, ...): resuming
@@ -672,7 +688,7 @@ def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
         if checkpoint is not None:
             state, policy, baseline = checkpoint
             run_dir.truncate_metrics(int(state["metrics_bytes"]))   # type: ignore[union-attr]
-            loop.restore(state, policy, baseline)
+            loop.restore(state, with_log_std_floor(policy, cfg.min_log_std), baseline)
         else:
             if run_dir is not None:
                 run_dir.truncate_metrics(0)
@@ -684,7 +700,7 @@ def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
             else:
                 assert expert is not None  # loaded above for every method but scratch
                 policy = expert
-            loop.fresh(policy.copy())
+            loop.fresh(with_log_std_floor(policy.copy(), cfg.min_log_std))
         result = loop.loop()
     finally:
         sampler.close()

@@ -900,6 +900,29 @@ def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_p
     assert "24 deterministic episodes; q = 0.667" in format_status(run_status(grand.path))
 
 
+def test_a_fork_with_a_higher_log_std_floor_lifts_the_exploration_noise_from_its_first_step(
+        tmp_path, npz_expert):
+    from herd_core.transfer import fork, load_policy, with_log_std_floor
+
+    cfg = _fake_cfg(npz_expert, max_iters=3)
+    run(cfg, tmp_path / "p", sampler_factory=lambda c: FakeSampler())
+    _, parent_policy, _ = RunDir(tmp_path / "p").load_checkpoint()  # type: ignore[misc]
+    assert parent_policy.min_log_std == -3.0 and parent_policy.log_std.max() < -0.5
+    info = fork(tmp_path / "p", tmp_path / "f", min_log_std=-0.5).fork_info()
+    assert info is not None and info["changed"] == {"min_log_std": [-3.0, -0.5]}
+    run(cfg.replace(min_log_std=-0.5, max_iters=5), tmp_path / "f", resume=True,
+        sampler_factory=lambda c: FakeSampler())
+    _, policy, _ = RunDir(tmp_path / "f").load_checkpoint()  # type: ignore[misc]
+    assert policy.min_log_std == -0.5 and policy.log_std.min() >= -0.5
+    # the default floor is the expert's own: a run starts from it unchanged
+    expert = load_policy(npz_expert)
+    before = expert.log_std.copy()
+    assert with_log_std_floor(expert, -3.0) is expert
+    assert np.array_equal(expert.log_std, before)
+    with pytest.raises(ValueError, match="min_log_std must be a finite number <= 0"):
+        fork(tmp_path / "p", tmp_path / "g", min_log_std=float("nan"))
+
+
 def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     from herd_core.transfer import fork
 
