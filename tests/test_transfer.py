@@ -958,6 +958,36 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     assert "eval_episodes 24 → 48" in out and f"herd transfer --out {tmp_path / 'a'} --resume" in out
 
 
+def test_exploration_noise_plays_the_same_scenes_at_each_arm_log_std(tmp_path, capsys):
+    script = _reference_runs_script("exploration_noise")
+    policy = GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0)
+    quiet = script.with_log_std(policy, [1, 2], -4.0)
+    assert quiet.log_std[[1, 2]].tolist() == [-4.0, -4.0] and quiet.log_std[0] == -1.0
+    assert np.all(policy.log_std == -1.0)                    # a copy: the policy is untouched
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D})
+    run_dir.write_phase(1, {"phase": 1, "status": "training", "alpha_start": [0.0] * D,
+                            "target": [0.25] * D})
+    run_dir.save_checkpoint(3, {"train_iters": 3, "metrics_bytes": 0}, policy,
+                            {"w": np.zeros(1)})
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*"))
+    assert script.main([str(tmp_path / "r"), "--episodes", "2", "--log-std=-4,-2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "on phase 1's robot (‖α‖/‖1‖ 0.250), scenes 6000–6001, sampled actions" in lines[0]
+    assert lines[1].strip() == ("as it is (ARTz -1.00, ARRx -1.00, ARRy -1.00, ARRz -1.00; "
+                                "floor -3.0): 0 of 2")
+    assert [line.strip() for line in lines[2:]] == [
+        f"log_std {v}: alone ARTz 0, ARRx 0, ARRy 0, ARRz 0; all 4 together 0 (of 2)"
+        for v in ("-4.00", "-2.00")]
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
+    for bad, message in ((["--log-std", "x"], "comma-separated numbers"),
+                         (["--log-std", "nan"], "finite numbers"),
+                         (["--episodes", "0"], "--episodes >= 1")):
+        with pytest.raises(SystemExit):
+            script.main([str(tmp_path / "r"), *bad])
+        assert message in capsys.readouterr().err
+
+
 def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
     script = _reference_runs_script("scene_difficulty")
     assert [round(n, 6) for n in script.alike_counts(0.5, 8, 2)] == [2.0, 4.0, 2.0]
