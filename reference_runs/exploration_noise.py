@@ -22,6 +22,7 @@ import numpy as np
 
 from herd_core.env import make_env
 from herd_core.evaluation import run_episode
+from herd_core.evolution import alpha_progress
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.runs import phase_robot, run_folder_argument
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                    for i, s in enumerate(seeds))
 
     print(f"{run.path}: {what} on phase {record['phase']}'s robot (‖α‖/‖1‖ "
-          f"{np.linalg.norm(alpha) / np.sqrt(alpha.size):.3f}), scenes {seeds[0]}–{seeds[-1]}, "
+          f"{alpha_progress(alpha):.3f}), scenes {seeds[0]}–{seeds[-1]}, "
           "sampled actions")
     own = ", ".join(f"{n} {policy.log_std[j]:+.2f}" for j, n in enumerate(arm))
     print(f"  as it is ({own}; floor {policy.min_log_std:+.1f}): "

@@ -22,6 +22,7 @@ import numpy as np
 from herd_core.assembly.parameters import body_parts
 from herd_core.env import make_env
 from herd_core.evaluation import rate_text, run_episode
+from herd_core.evolution import alpha_progress
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.runs import phase_robot, run_folder_argument
 from herd_core.tasks.base import SUCCESS_STEPS
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     switched_off = switch_off_contacts(env, {b for b, part in parts.items() if part in args.no_contact})
     if args.no_contact:
         what += f", with the collisions of {', '.join(args.no_contact)} switched off ({switched_off} geoms)"
-    print(f"{run.path}: {what} on {where} (‖α‖/‖1‖ {np.linalg.norm(alpha) / np.sqrt(alpha.size):.3f}),"
+    print(f"{run.path}: {what} on {where} (‖α‖/‖1‖ {alpha_progress(alpha):.3f}),"
           f" scenes {args.seed}–{args.seed + args.episodes - 1}")
     for name in ("mean", "sampled"):
         rows = [play(env, policy, args.seed + i,

@@ -32,6 +32,7 @@ import numpy as np
 
 from herd_core.env import HerdEnv, make_env
 from herd_core.evaluation import run_episode
+from herd_core.evolution import alpha_progress
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.runs import phase_robot, read_json, run_folder_argument
 from herd_core.tasks.base import SUCCESS_STEPS
@@ -129,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     rate = float(sampled.mean())
     observed = np.bincount(per_scene, minlength=args.repeats + 1)
     print(f"{run.path}: {what} on phase {record['phase']}'s robot (‖α‖/‖1‖ "
-          f"{np.linalg.norm(alpha) / np.sqrt(alpha.size):.3f}), scenes {seeds[0]}–{seeds[-1]}")
+          f"{alpha_progress(alpha):.3f}), scenes {seeds[0]}–{seeds[-1]}")
     print(f"  sampled actions: success {rate:.3f} over {sampled.size} episodes; mean actions: "
           f"{int(mean.sum())} of {args.episodes} scenes")
     print(f"  scenes by sampled successes out of {args.repeats}: " + ", ".join(
