@@ -262,20 +262,24 @@ def parse_alpha(text: str, dim: int):
     if path.suffix in (".json", ".npy"):
         if not path.is_file():
             raise CLIError(f"alpha file not found: {path}")
-        if path.suffix == ".npy":
-            alpha = np.load(path, allow_pickle=False)
-        else:
-            data = json.loads(path.read_text())
-            # a bare list, or a record holding one: a metrics line's "alpha", or a
-            # phases/NNNN.json's robot (where it ended, or its target while it trains)
-            if isinstance(data, dict):
-                from herd_core.runs import phase_robot
+        try:
+            data = (np.load(path, allow_pickle=False) if path.suffix == ".npy"
+                    else json.loads(path.read_text()))
+        except (ValueError, OSError) as e:   # json.JSONDecodeError is a ValueError
+            raise CLIError(f"{path}: not a readable alpha file ({e})") from None
+        # an array, a bare list, or a record holding one: a metrics line's "alpha", or a
+        # phases/NNNN.json's robot (where it ended, or its target while it trains)
+        if isinstance(data, dict):
+            from herd_core.runs import phase_robot
 
-                keys = ("alpha", "alpha_end", "target", "alpha_start")
-                if not any(data.get(k) is not None for k in keys):
-                    raise CLIError(f"{path} holds none of {', '.join(keys)}")
-                data = data["alpha"] if data.get("alpha") is not None else phase_robot(data)
+            keys = ("alpha", "alpha_end", "target", "alpha_start")
+            if not any(data.get(k) is not None for k in keys):
+                raise CLIError(f"{path} holds none of {', '.join(keys)}")
+            data = data["alpha"] if data.get("alpha") is not None else phase_robot(data)
+        try:
             alpha = np.asarray(data, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise CLIError(f"{path}: alpha must be a list of numbers") from None
     else:
         try:
             a = float(text)

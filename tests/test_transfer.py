@@ -559,6 +559,16 @@ def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
     assert cli_main(["eval", "--run", str(out), "--alpha", str(tmp_path / "other.json"),
                      "--episodes", "1"]) == 2
     assert "holds none of alpha, alpha_end, target, alpha_start" in capsys.readouterr().err
+    # unreadable alpha files: one line naming the file
+    (tmp_path / "cut.json").write_text('{"alpha": [')
+    (tmp_path / "words.json").write_text('["a", 1]')
+    (tmp_path / "junk.npy").write_bytes(b"not an array")
+    for name, message in (("cut.json", "cut.json: not a readable alpha file"),
+                          ("words.json", "words.json: alpha must be a list of numbers"),
+                          ("junk.npy", "junk.npy: not a readable alpha file")):
+        assert cli_main(["eval", "--run", str(out), "--alpha", str(tmp_path / name),
+                         "--episodes", "1"]) == 2
+        assert message in capsys.readouterr().err
     assert cli_main(["eval", "--run", str(out), "--alpha", "0.5", "--policy", str(dapg_expert),
                      "--episodes", "1"]) == 0
     assert f"{dapg_expert} on α = 0.5 (‖α‖/‖1‖ 0.500)" in capsys.readouterr().out
