@@ -384,9 +384,12 @@ class RunDir:
         if pid is not None:
             raise ValueError(f"{self.path}: a transfer (pid {pid}) is still writing it; stop it "
                              "first")
-        if not self.state_path.is_file():
+        # read, not just copied: a corrupt checkpoint fails here, naming its file, rather than
+        # at the fork's first --resume
+        checkpoint = self.load_checkpoint()
+        if checkpoint is None:
             raise ValueError(f"{self.path} has no checkpoint yet: nothing to branch from")
-        state = read_json(self.state_path)
+        state = checkpoint[0]
         target = Path(dest)
         if target.exists() and (not target.is_dir() or any(target.iterdir())):
             raise FileExistsError(f"{target} already exists; a fork needs a new folder")

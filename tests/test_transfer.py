@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -956,6 +957,13 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
             fork(kw.pop("parent"), kw.pop("out"), **kw)
     with RunDir(tmp_path / "p").lock(), pytest.raises(ValueError, match="still writing it"):
         fork(tmp_path / "p", tmp_path / "a")
+    # a checkpoint cut short: the fork names the file instead of copying it
+    shutil.copytree(tmp_path / "p", tmp_path / "cut")
+    policy_file = tmp_path / "cut" / "checkpoint" / read_json(
+        RunDir(tmp_path / "cut").state_path)["policy"]
+    policy_file.write_bytes(policy_file.read_bytes()[:100])
+    with pytest.raises(ValueError, match=f"{policy_file}: not a readable herd policy file"):
+        fork(tmp_path / "cut", tmp_path / "a")
     assert not (tmp_path / "a").exists() and not list(tmp_path.glob(".*fork-tmp"))
     assert (tmp_path / "taken" / "x").read_text() == "mine"
     # the command: one line each way
