@@ -51,6 +51,7 @@ import json
 import os
 import tempfile
 import time
+import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,8 +121,12 @@ def atomic_save_policy(path: str | Path, policy: GaussianMLPPolicy) -> None:
 
 
 def load_npz(path: str | Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    # a cut-short .npz still starts with the zip magic: numpy then raises BadZipFile/EOFError
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable .npz file ({e})") from e
 
 
 def read_json(path: str | Path) -> Any:

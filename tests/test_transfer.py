@@ -964,6 +964,13 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     policy_file.write_bytes(policy_file.read_bytes()[:100])
     with pytest.raises(ValueError, match=f"{policy_file}: not a readable herd policy file"):
         fork(tmp_path / "cut", tmp_path / "a")
+    shutil.rmtree(tmp_path / "cut")
+    shutil.copytree(tmp_path / "p", tmp_path / "cut")
+    baseline_file = tmp_path / "cut" / "checkpoint" / read_json(
+        RunDir(tmp_path / "cut").state_path)["baseline"]
+    baseline_file.write_bytes(baseline_file.read_bytes()[:100])
+    with pytest.raises(ValueError, match=f"{baseline_file}: not a readable .npz file"):
+        fork(tmp_path / "cut", tmp_path / "a")
     assert not (tmp_path / "a").exists() and not list(tmp_path.glob(".*fork-tmp"))
     assert (tmp_path / "taken" / "x").read_text() == "mine"
     # the command: one line each way
