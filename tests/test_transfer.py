@@ -957,20 +957,15 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
             fork(kw.pop("parent"), kw.pop("out"), **kw)
     with RunDir(tmp_path / "p").lock(), pytest.raises(ValueError, match="still writing it"):
         fork(tmp_path / "p", tmp_path / "a")
-    # a checkpoint cut short: the fork names the file instead of copying it
-    shutil.copytree(tmp_path / "p", tmp_path / "cut")
-    policy_file = tmp_path / "cut" / "checkpoint" / read_json(
-        RunDir(tmp_path / "cut").state_path)["policy"]
-    policy_file.write_bytes(policy_file.read_bytes()[:100])
-    with pytest.raises(ValueError, match=f"{policy_file}: not a readable herd policy file"):
-        fork(tmp_path / "cut", tmp_path / "a")
-    shutil.rmtree(tmp_path / "cut")
-    shutil.copytree(tmp_path / "p", tmp_path / "cut")
-    baseline_file = tmp_path / "cut" / "checkpoint" / read_json(
-        RunDir(tmp_path / "cut").state_path)["baseline"]
-    baseline_file.write_bytes(baseline_file.read_bytes()[:100])
-    with pytest.raises(ValueError, match=f"{baseline_file}: not a readable .npz file"):
-        fork(tmp_path / "cut", tmp_path / "a")
+    # a checkpoint file cut short: the fork names the file instead of copying it
+    for key, message in (("policy", "not a readable herd policy file"),
+                         ("baseline", "not a readable .npz file")):
+        shutil.rmtree(tmp_path / "cut", ignore_errors=True)
+        shutil.copytree(tmp_path / "p", tmp_path / "cut")
+        cut = tmp_path / "cut" / "checkpoint" / read_json(RunDir(tmp_path / "cut").state_path)[key]
+        cut.write_bytes(cut.read_bytes()[:100])
+        with pytest.raises(ValueError, match=f"{cut}: {message}"):
+            fork(tmp_path / "cut", tmp_path / "a")
     assert not (tmp_path / "a").exists() and not list(tmp_path.glob(".*fork-tmp"))
     assert (tmp_path / "taken" / "x").read_text() == "mine"
     # the command: one line each way
