@@ -50,6 +50,7 @@ from app.work import (
     estimate_jacobian_job,
     zero_policy,
 )
+from herd_core.control import DEFAULT_IK_MAX_STEP
 
 _GROUP_COLORS = ("#1971c2", "#e8590c", "#2f9e44", "#9c36b5", "#f08c00", "#0c8599", "#c2255c",
                  "#5c940d", "#495057", "#364fc7")
@@ -65,6 +66,8 @@ class ExplorerConfig:
     run: Path | None = None           # a transfer run folder to inspect
     seed: int = 0
     slider_step: float = 0.01
+    # the robot arm controller's step limit (herd_core.control); a loaded run brings its own
+    ik_max_step: float = DEFAULT_IK_MAX_STEP
     deps: DepsSettings = field(default_factory=DepsSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     # Rollout processes of the job thread's sampler: 1 keeps the page responsive on two
@@ -85,8 +88,9 @@ class Explorer:
 
         self.config = cfg = config or ExplorerConfig()
         self.server = server
-        self.env = env if env is not None else herd_core.make_env(cfg.task, cfg.robot,
-                                                                  seed=cfg.seed)
+        self.env = env if env is not None else herd_core.make_env(
+            cfg.task, cfg.robot, seed=cfg.seed, ik_max_step=cfg.ik_max_step)
+        self._ik_max_step = self.env.ik_max_step   # what the job thread's sampler must use
         self.space = self.env.space
         model = self.env.model
         self.morph = MeshMorph(model, self.space)
@@ -319,6 +323,9 @@ class Explorer:
                         *(uplot.Series(label=g, stroke=_GROUP_COLORS[k % len(_GROUP_COLORS)])
                           for k, g in enumerate(self.space.groups))),
                 title="α per group over phases", aspect=1.4, order=self._run_plot_order)
+        # replay, estimates and training on the run's robots use the arm controller it ran with
+        self.env.ik_max_step = self._ik_max_step = float(
+            run.config.get("ik_max_step", DEFAULT_IK_MAX_STEP))
         self._show_run(run)
         if len(run):
             self._show_phase(len(run) - 1)
@@ -400,6 +407,9 @@ class Explorer:
 
     def _ensure_sampler(self) -> Any:
         """Job thread: the sampler, built on first use (a few seconds: it compiles models)."""
+        if self._sampler is not None and self._sampler.ik_max_step != self._ik_max_step:
+            self._sampler.close()   # a run with another arm controller was loaded since
+            self._sampler = None
         if self._sampler is None:
             from herd_core.sampler import Sampler
 
@@ -407,7 +417,8 @@ class Explorer:
                                      "compile their own models)...")
             self._sampler = Sampler(self.config.task, self.config.robot,
                                     workers=self.config.sampler_workers, seed=self.config.seed,
-                                    envs_per_worker=self.config.envs_per_worker)
+                                    envs_per_worker=self.config.envs_per_worker,
+                                    ik_max_step=self._ik_max_step)
         return self._sampler
 
     def _chunk(self) -> int:
@@ -524,7 +535,8 @@ class Explorer:
 
             return sweep_parameters(policy, cfg.task, cfg.robot, alpha, value,
                                     episodes=episodes, seed=cfg.seed, sampler=sampler,
-                                    horizon=cfg.deps.horizon, progress=progress)
+                                    horizon=cfg.deps.horizon, ik_max_step=sampler.ik_max_step,
+                                    progress=progress)
 
         if not self._submit_job("sweep", job, self._sweep_done, self.sweep_md):
             return

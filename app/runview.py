@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from herd_core.runs import RunDir, read_json
+
 
 @dataclass(frozen=True)
 class RunView:
@@ -69,7 +71,7 @@ class RunView:
         run kept in ``reference_runs/`` leaves those files out: they are the third-party
         expert itself)."""
         index = int(self.phases[i].get("phase", i))
-        p = self.path / "phases" / f"{index:04d}.npz"
+        p = RunDir(self.path).phase_file(index, ".npz")   # a fork's early phases: its parent's
         if p.is_file():
             return p
         expert = self.config.get("expert")
@@ -154,21 +156,17 @@ def load_run(path: str | Path, previous: RunView | None = None) -> RunView:
     since are parsed, unless the file no longer holds what ``previous`` read (a resume cuts
     metrics.jsonl back to its last checkpoint and writes new records); then all are. Phase
     files are re-read only when they changed."""
-    from herd_core.runs import RunDir, read_json
-
     run = RunDir.read_only(Path(path).expanduser())
     prev = previous if previous is not None and previous.path == run.path else None
     result_path = run.path / "result.json"
     metrics: tuple[dict[str, Any], ...] = ()
     end, tail = 0, b""
-    if run.metrics_path.is_file():
-        start = 0
-        if prev is not None and prev.metrics_end and _holds(run.metrics_path, prev.metrics_end,
-                                                             prev.metrics_tail):
-            metrics, start = prev.metrics, prev.metrics_end
-        new, end = run.metrics_from(start)
-        metrics += tuple(new)
-        tail = _bytes_before(run.metrics_path, end)
+    start = 0
+    if prev is not None and prev.metrics_end and _holds(run, prev.metrics_end, prev.metrics_tail):
+        metrics, start = prev.metrics, prev.metrics_end
+    new, end = run.metrics_from(start)
+    metrics += tuple(new)
+    tail = _bytes_before(run, end)
     # a DEPS phase file holds its 73 perturbations: hundreds of them are megabytes of JSON
     known = dict(zip(prev.phase_stamps, prev.phases, strict=True)) if prev is not None else {}
     phases, stamps = [], []
@@ -186,12 +184,10 @@ def load_run(path: str | Path, previous: RunView | None = None) -> RunView:
 _TAIL_BYTES = 256   # part of the last record, its wall time included: differs after a resume
 
 
-def _bytes_before(path: Path, end: int) -> bytes:
-    with open(path, "rb") as f:
-        f.seek(max(0, end - _TAIL_BYTES))
-        return f.read(min(end, _TAIL_BYTES))
+def _bytes_before(run: RunDir, end: int) -> bytes:
+    return run.metrics_bytes(max(0, end - _TAIL_BYTES), end)
 
 
-def _holds(path: Path, end: int, tail: bytes) -> bool:
-    """Whether ``path`` still has ``tail`` just before byte ``end``."""
-    return path.stat().st_size >= end and _bytes_before(path, end) == tail
+def _holds(run: RunDir, end: int, tail: bytes) -> bool:
+    """Whether the run's metrics still have ``tail`` just before byte ``end``."""
+    return run.metrics_size() >= end and _bytes_before(run, end) == tail

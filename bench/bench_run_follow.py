@@ -40,7 +40,7 @@ def main() -> None:
         last_phase = run.phase_files()[-1]
         view = load_run(copy)
         print(f"{args.run}: {len(view.metrics):,} records "
-              f"({run.metrics_path.stat().st_size / 1e6:.1f} MB), {len(view)} phases")
+              f"({run.metrics_size() / 1e6:.1f} MB), {len(view)} phases")
         full_s, incr_s = [], []
         for _ in range(args.reps):
             for _ in range(args.records):

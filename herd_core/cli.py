@@ -251,7 +251,28 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stochastic", action="store_true", help="sample actions (default: mean)")
+    _ik_max_step_argument(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _ik_max_step_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ik-max-step", type=float,
+                   help="the robot arm controller's step limit, rad per env step (default: the "
+                   "run's with --run, else 0.25)")
+
+
+def _ik_max_step(args: argparse.Namespace) -> float:
+    """--ik-max-step, else the run's own setting (runs from before it have the default)."""
+    from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
+    from herd_core.runs import RunDir
+
+    value = args.ik_max_step
+    if value is None and args.run is not None:
+        value = RunDir.read_only(args.run).config().get("ik_max_step")
+    try:
+        return check_ik_max_step(DEFAULT_IK_MAX_STEP if value is None else value)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
 
 
 def parse_alpha(text: str, dim: int):
@@ -304,7 +325,8 @@ def _eval_run(args: argparse.Namespace) -> int:
     try:
         task, robot, policy, alpha, what = _subject(args, args.alpha)
         result = evaluate(policy, task, robot, alpha, episodes=args.episodes,
-                          seed=args.seed, deterministic=not args.stochastic)
+                          seed=args.seed, deterministic=not args.stochastic,
+                          ik_max_step=_ik_max_step(args))
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
     if what and not args.json:
@@ -358,12 +380,12 @@ def _run_subject(args: argparse.Namespace, alpha_text: str | None
             raise CLIError(f"--{key} {getattr(args, key)}: the run is {task} on {robot}")
     dim = int(cfg["alpha_dim"])
     if args.phase is not None:
-        file = run.phases_dir / f"{args.phase:04d}.json"
+        file = run.phase_file(args.phase)
         if not file.is_file():
             count = len(run.phase_files())
             raise CLIError(f"{run.path} has no phase {args.phase} (phases 0 to {count - 1})")
         robot_alpha, where = phase_robot(read_json(file)), f"phase {args.phase}'s robot"
-        policy_file = run.phases_dir / f"{args.phase:04d}.npz"
+        policy_file = run.phase_file(args.phase, ".npz")
         if args.policy is None and not policy_file.is_file():
             raise CLIError(f"phase {args.phase} saved no policy (it trained nothing); give "
                            "--policy")
@@ -412,6 +434,7 @@ def _sweep_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=10, help="per robot (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
+    _ik_max_step_argument(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -424,7 +447,7 @@ def _sweep_run(args: argparse.Namespace) -> int:
         value = args.value if args.value is not None else 1.0 if args.run is not None else 0.3
         result = sweep_parameters(policy, task, robot, base, value,
                                   parameters=names, episodes=args.episodes, seed=args.seed,
-                                  workers=args.workers)
+                                  workers=args.workers, ik_max_step=_ik_max_step(args))
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
     if args.json:

@@ -38,6 +38,20 @@ import numpy as np
 
 from herd_core.kinematics import intrinsic_xyz_angles
 
+# The robot arm controller's cap on one DLS step's joint-space norm (rad per env step). It keeps
+# a step in its linear regime and, since the servos are sent to qpos + dq, it also caps the
+# servo force the controller asks for (kp·dq): it is the arm's speed limit.
+DEFAULT_IK_MAX_STEP = 0.25
+
+
+def check_ik_max_step(value: float) -> float:
+    """``value`` as a float, or ValueError unless it lies in (0, 1]."""
+    value = float(value)
+    if not (math.isfinite(value) and 0.0 < value <= 1.0):
+        raise ValueError(f"ik_max_step must lie in (0, 1] (rad per env step), got {value}")
+    return value
+
+
 GRASP_ACTUATORS = tuple(f"A_{f}J{k}" for f in ("FF", "MF", "RF", "LF") for k in (2, 1, 0))
 
 _SLIDES = {"ARTx": 0, "ARTy": 1, "ARTz": 2}
@@ -137,7 +151,7 @@ class EndEffectorController:
     arm_qpos: np.ndarray        # qpos indices of the robot arm joints
     arm_joint_ids: np.ndarray
     damping: float = 0.05
-    max_step: float = 0.25      # rad per env step: keeps one DLS step in its linear regime
+    max_step: float = DEFAULT_IK_MAX_STEP   # see DEFAULT_IK_MAX_STEP
 
     def __post_init__(self) -> None:
         nv = self.model.nv

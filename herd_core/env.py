@@ -21,7 +21,13 @@ from gymnasium.utils import seeding
 
 from herd_core.assembly.model import EvolvableModel
 from herd_core.assembly.source import SOURCE_ROBOT, SourceHandModel
-from herd_core.control import GRASP_ACTUATORS, AdroitArmKinematics, EndEffectorController
+from herd_core.control import (
+    DEFAULT_IK_MAX_STEP,
+    GRASP_ACTUATORS,
+    AdroitArmKinematics,
+    EndEffectorController,
+    check_ik_max_step,
+)
 from herd_core.tasks import FRAME_SKIP, HORIZON, make_task
 
 REWARDS = ("sparse", "dense")
@@ -49,9 +55,11 @@ class HerdEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
     def __init__(self, task: str = "door", robot: str = "sawyer", alpha=None,
-                 seed: int | None = None, reward: str = "sparse", render_mode: str | None = None):
+                 seed: int | None = None, reward: str = "sparse", render_mode: str | None = None,
+                 ik_max_step: float = DEFAULT_IK_MAX_STEP):
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+        self._ik_max_step = check_ik_max_step(ik_max_step)
         self.task = make_task(task)
         self.robot = robot
         self.reward_type = reward
@@ -124,7 +132,18 @@ class HerdEnv(gym.Env):
             flange_body=m.body(asm.arm.ee_body).id,
             arm_dofs=np.array([m.jnt_dofadr[j] for j in self._robot_jnt]),
             arm_qpos=np.array([m.jnt_qposadr[j] for j in self._robot_jnt]),
-            arm_joint_ids=self._robot_jnt)
+            arm_joint_ids=self._robot_jnt, max_step=self._ik_max_step)
+
+    @property
+    def ik_max_step(self) -> float:
+        """The robot arm controller's step limit (rad per env step, ``DEFAULT_IK_MAX_STEP``)."""
+        return self._ik_max_step
+
+    @ik_max_step.setter
+    def ik_max_step(self, value: float) -> None:
+        self._ik_max_step = check_ik_max_step(value)
+        if self.controller is not None:
+            self.controller.max_step = self._ik_max_step
 
     # -- the robot -------------------------------------------------------------------------------
     @property
@@ -300,11 +319,13 @@ class HerdEnv(gym.Env):
 
 
 def make_env(task: str, robot: str, *, alpha=None, seed: int | None = None,
-             reward: str = "sparse") -> HerdEnv:
+             reward: str = "sparse", ik_max_step: float = DEFAULT_IK_MAX_STEP) -> HerdEnv:
     """The environment of ``task`` on ``robot`` at α (the source robot when omitted).
 
-    ``robot="adroit"`` is the ADROIT hand alone in gym's scene (no evolution, D = 0)."""
-    return HerdEnv(task=task, robot=robot, alpha=alpha, seed=seed, reward=reward)
+    ``robot="adroit"`` is the ADROIT hand alone in gym's scene (no evolution, D = 0).
+    ``ik_max_step``: the robot arm controller's step limit (:data:`DEFAULT_IK_MAX_STEP`)."""
+    return HerdEnv(task=task, robot=robot, alpha=alpha, seed=seed, reward=reward,
+                   ik_max_step=ik_max_step)
 
 
 def register_envs() -> None:

@@ -15,6 +15,7 @@ from statistics import NormalDist
 
 import numpy as np
 
+from herd_core.control import DEFAULT_IK_MAX_STEP
 from herd_core.env import HerdEnv, make_env
 from herd_core.tasks import HORIZON, SUCCESS_STEPS
 
@@ -95,11 +96,15 @@ def run_episode(env: HerdEnv, policy, seed: int, *, deterministic: bool = True,
 
 
 def evaluate(policy, task: str, robot: str, alpha=None, *, episodes: int = 100, seed: int = 0,
-             deterministic: bool = True, env: HerdEnv | None = None) -> EvalResult:
-    """Success rate of ``policy`` on F(α) over ``episodes`` seeded episodes."""
+             deterministic: bool = True, env: HerdEnv | None = None,
+             ik_max_step: float = DEFAULT_IK_MAX_STEP) -> EvalResult:
+    """Success rate of ``policy`` on F(α) over ``episodes`` seeded episodes.
+
+    ``ik_max_step``: the robot arm controller's step limit of the env made here (a run's
+    ``TransferConfig.ik_max_step``); a given ``env`` keeps its own."""
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
-    env = env or make_env(task, robot, alpha=alpha)
+    env = env or make_env(task, robot, alpha=alpha, ik_max_step=ik_max_step)
     if alpha is not None:
         env.set_alpha(alpha)
     obs_dim, act_dim = env.task.obs_dim, env.task.act_dim
@@ -152,6 +157,7 @@ class SweepResult:
 def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
                      parameters=None, episodes: int = 10, seed: int = 0, workers: int = 2,
                      sampler=None, horizon: int = HORIZON,
+                     ik_max_step: float = DEFAULT_IK_MAX_STEP,
                      progress: Callable[[float], None] | None = None) -> SweepResult:
     """One-at-a-time sensitivity: the success rate of ``policy`` on the base robot F(α_base)
     and on each robot that differs from it in one evolution parameter, set to ``value``.
@@ -189,11 +195,14 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
         robots.append(a)
     if sampler is not None and (sampler.task, sampler.robot) != (task, robot):
         raise ValueError(f"the sampler runs {sampler.task}/{sampler.robot}, not {task}/{robot}")
+    if sampler is not None and sampler.ik_max_step != ik_max_step:
+        raise ValueError(f"the sampler's ik_max_step is {sampler.ik_max_step}, not {ik_max_step}")
     seeds = seed + np.arange(episodes)
     noise = np.array([[seed, i] for i in range(episodes)])
     with contextlib.ExitStack() as stack:
         if sampler is None:
-            sampler = stack.enter_context(Sampler(task, robot, workers=workers, seed=seed))
+            sampler = stack.enter_context(Sampler(task, robot, workers=workers, seed=seed,
+                                                  ik_max_step=ik_max_step))
         steps = np.zeros((len(robots), episodes), dtype=int)
         per_call = max(1, _SWEEP_CALL_EPISODES // episodes)   # robots per sample() call
         for k in range(0, len(robots), per_call):

@@ -15,7 +15,8 @@ Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is
       checkpoint/baseline-SSSSSSS.npz  value baseline (weights + Adam state, MLPBaseline.state_dict)
       policy.npz, result.json        the final policy and outcome, once the run is finished
       fork.json                      only in a fork (``herd fork``): the run it branched from,
-                                     at which step, and the settings it changed
+                                     at which step, the settings it changed and, in
+                                     ``inherits``, the part of its history it reads from there
       .lock                          flock()-ed by the process running the transfer
 
 A metrics record holds at least: ``step`` (0, 1, ...), ``kind`` (``check``: line 5 of
@@ -29,6 +30,15 @@ false, or null when it evaluated nothing),
 add the NPG statistics and the iteration's ``sample_time`` / ``update_time``. With
 ``jacobian_redraws`` > 0, ``jacobian`` records and their phase files add ``jacobian_draws``
 (scene sets simulated; every one is in the counts).
+
+Forks share their parent's history instead of copying it. ``fork.json``'s ``inherits``
+``{"metrics_bytes": N, "phase": P}`` says that the fork's metrics stream is the parent's first
+N bytes followed by the fork's own metrics.jsonl, and that phases before P are the parent's
+files (finished phases never change; P, in progress at the fork, is the fork's own copy).
+Every offset (``metrics_bytes`` in ``state.json``, :meth:`RunDir.metrics_from`) counts in that
+whole stream, so a fork reads, resumes and forks again exactly as a copy would. The parent is
+found at the path fork.json names or, when that is gone (a clone, a copied folder), beside
+the fork under the same name. Forks made before ``inherits`` hold a full copy.
 
 :func:`run_status` (what ``herd status`` prints) reads where a run stands without writing to
 it: running (a transfer holds ``.lock``), stopped (killed or out of budget; resumable),
@@ -140,6 +150,7 @@ class RunDir:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self._inherited: tuple[RunDir, int, int] | None | bool = False   # False: not read yet
 
     # paths
     @property
@@ -241,25 +252,70 @@ class RunDir:
         if diff:
             raise ValueError(f"{self.path} holds a different run; " + "; ".join(diff))
 
+    # history shared with a parent (forks)
+    def inherited(self) -> tuple[RunDir, int, int] | None:
+        """(parent, metrics bytes, first own phase) of a fork that reads its history from its
+        parent (see the module docstring), or None for a run that holds all of its own."""
+        if self._inherited is False:
+            info = self.fork_info()
+            share = info.get("inherits") if info is not None else None
+            self._inherited = None if share is None else (
+                self._find_parent(str(info["parent"])),   # type: ignore[index]
+                int(share["metrics_bytes"]), int(share["phase"]))
+        return self._inherited   # type: ignore[return-value]
+
+    def _find_parent(self, recorded: str) -> RunDir:
+        for candidate in (Path(recorded), self.path.parent / Path(recorded).name):
+            if (candidate / "config.json").is_file():
+                return RunDir(candidate)
+        raise FileNotFoundError(
+            f"{self.path} is a fork that reads its history up to its fork step from its parent "
+            f"{recorded}, which is not there (nor beside the fork as {Path(recorded).name}/)")
+
+    def _own_offset(self) -> int:
+        """Where this folder's own metrics.jsonl starts in the run's metrics stream."""
+        share = self.inherited()
+        return 0 if share is None else share[1]
+
     # metrics
+    def metrics_size(self) -> int:
+        """The length in bytes of the run's metrics stream (a fork's inherited part included)."""
+        own = self.metrics_path.stat().st_size if self.metrics_path.is_file() else 0
+        return self._own_offset() + own
+
+    def metrics_bytes(self, start: int, end: int) -> bytes:
+        """Bytes ``start``..``end`` of the run's metrics stream (fewer where it is shorter)."""
+        share = self.inherited()
+        out = b""
+        offset = 0
+        if share is not None:
+            parent, offset, _ = share
+            if start < offset:
+                out = parent.metrics_bytes(start, min(end, offset))
+        if end > offset and self.metrics_path.is_file():
+            with open(self.metrics_path, "rb") as f:
+                f.seek(max(0, start - offset))
+                out += f.read(end - max(start, offset))
+        return out
+
     def append_metric(self, record: Mapping[str, Any]) -> int:
-        """Append one JSON line, fsynced; returns the file's new length in bytes."""
+        """Append one JSON line, fsynced; returns the metrics stream's new length in bytes."""
         line = json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n"
         with open(self.metrics_path, "ab") as f:
             f.write(line.encode())
             f.flush()
             os.fsync(f.fileno())
-            return f.tell()
+            return self._own_offset() + f.tell()
 
     def truncate_metrics(self, nbytes: int) -> None:
-        """Cut metrics.jsonl back to the ``nbytes`` a checkpoint covers (drops uncommitted lines)."""
-        size = self.metrics_path.stat().st_size
-        if size < nbytes:
+        """Cut the metrics back to the ``nbytes`` a checkpoint covers (drops uncommitted lines)."""
+        size, own = self.metrics_size(), nbytes - self._own_offset()
+        if size < nbytes or own < 0:
             raise ValueError(f"{self.metrics_path} has {size} bytes but the checkpoint covers "
                              f"{nbytes}: the run folder was modified")
         if size > nbytes:
             with open(self.metrics_path, "r+b") as f:
-                f.truncate(nbytes)
+                f.truncate(own)
                 f.flush()
                 os.fsync(f.fileno())
 
@@ -267,15 +323,29 @@ class RunDir:
         """Every complete record (a torn last line, from a kill mid-write, is skipped)."""
         return self.metrics_from(0)[0]
 
-    def metrics_from(self, offset: int) -> tuple[list[dict[str, Any]], int]:
-        """The complete records from byte ``offset`` on (a line start) and the byte offset just
-        past the last of them: a reader that follows a live run parses only what is new (a
-        long run's metrics.jsonl reaches tens of MB, seconds of parsing)."""
-        out = []
+    def metrics_from(self, offset: int, end: int | None = None
+                     ) -> tuple[list[dict[str, Any]], int]:
+        """The complete records from byte ``offset`` on (a line start), up to byte ``end`` if
+        given, and the byte offset just past the last of them: a reader that follows a live
+        run parses only what is new (a long run's metrics.jsonl reaches tens of MB, seconds of
+        parsing)."""
+        out: list[dict[str, Any]] = []
+        share = self.inherited()
+        own_start = 0
+        if share is not None:
+            parent, own_start, _ = share
+            if offset < own_start:
+                stop = own_start if end is None else min(end, own_start)
+                out, offset = parent.metrics_from(offset, stop)
+                if offset < stop:
+                    raise ValueError(f"{parent.metrics_path} ends before the {own_start} bytes "
+                                     f"that the fork {self.path} inherits from it")
+        if (end is not None and offset >= end) or not self.metrics_path.is_file():
+            return out, offset
         with open(self.metrics_path, "rb") as f:
-            f.seek(offset)
+            f.seek(offset - own_start)
             for raw in f:
-                if not raw.endswith(b"\n"):
+                if not raw.endswith(b"\n") or (end is not None and offset + len(raw) > end):
                     break
                 out.append(json.loads(raw))
                 offset += len(raw)
@@ -289,8 +359,21 @@ class RunDir:
             atomic_save_policy(self.phases_dir / f"{index:04d}.npz", policy)
 
     def phase_files(self) -> list[Path]:
-        """The phase records' files, in phase order."""
-        return sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].json"))
+        """The phase records' files, in phase order (a fork's first ones its parent's)."""
+        own = sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].json"))
+        share = self.inherited()
+        if share is None:
+            return own
+        parent, _, first_own = share
+        return [p for p in parent.phase_files() if int(p.stem) < first_own] + \
+            [p for p in own if int(p.stem) >= first_own]
+
+    def phase_file(self, index: int, suffix: str = ".json") -> Path:
+        """Where phase ``index``'s record (``.json``) or policy (``.npz``) is, or would be."""
+        share = self.inherited()
+        if share is not None and index < share[2]:
+            return share[0].phase_file(index, suffix)
+        return self.phases_dir / f"{index:04d}{suffix}"
 
     def phases(self) -> list[dict[str, Any]]:
         return [read_json(p) for p in self.phase_files()]
@@ -356,8 +439,8 @@ class RunDir:
                 raise ValueError(f"{self.path} has no phase yet")
             policy, what = self.latest_policy()
             return policy, what, read_json(files[-1])
-        record_file = self.phases_dir / f"{phase:04d}.json"
-        policy_file = self.phases_dir / f"{phase:04d}.npz"
+        record_file = self.phase_file(phase)
+        policy_file = self.phase_file(phase, ".npz")
         if not record_file.is_file() or not policy_file.is_file():
             raise ValueError(f"phase {phase} of {self.path} has no record or saved no policy")
         return (GaussianMLPPolicy.load(policy_file), f"the policy that ended phase {phase}",
@@ -374,13 +457,15 @@ class RunDir:
 
     def branch(self, dest: str | Path, config: Mapping[str, Any],
                changed: Mapping[str, tuple[Any, Any]]) -> RunDir:
-        """Copy this stopped run, as its last checkpoint left it, into the new folder ``dest``
+        """Branch this stopped run, as its last checkpoint left it, into the new folder ``dest``
         with ``config`` (without "format") as its config.json, and record the fork there.
 
-        What is copied is exactly what resuming reads: metrics.jsonl up to the checkpoint's
-        ``metrics_bytes`` (lines a kill left uncommitted stay behind), every phase file and
-        the checkpoint's two files. The copy is assembled under a temporary name and renamed
-        into place, so a failed fork leaves no half-made run behind."""
+        The fork shares what cannot change: the metrics up to the checkpoint's
+        ``metrics_bytes`` (lines a kill left uncommitted stay behind) and the finished phases
+        are read from this run (``inherits`` in fork.json, see the module docstring); the phase
+        in progress and the checkpoint's files are copied, since the fork rewrites them. The
+        fork is assembled under a temporary name and renamed into place, so a failed fork
+        leaves no half-made run behind."""
         import shutil
 
         if (self.path / "result.json").is_file():
@@ -406,15 +491,17 @@ class RunDir:
             new.phases_dir.mkdir(parents=True)
             new.checkpoint_dir.mkdir()
             atomic_write_json(new.config_path, {"format": FORMAT, **config})
-            with open(self.metrics_path, "rb") as f:
-                head = f.read(int(state["metrics_bytes"]))
-            if len(head) != int(state["metrics_bytes"]):
+            shared, first_own = int(state["metrics_bytes"]), int(state["phase"])
+            if self.metrics_size() < shared:
                 raise ValueError(f"{self.metrics_path} is shorter than its checkpoint says: "
                                  "the run folder was modified")
-            atomic_write_bytes(new.metrics_path, head)
-            for file in sorted(self.phases_dir.glob("[0-9][0-9][0-9][0-9].*")):
-                if file.suffix in (".json", ".npz"):
-                    shutil.copyfile(file, new.phases_dir / file.name)
+            new.metrics_path.touch()
+            for file in self.phase_files():
+                index = int(file.stem)
+                if index >= first_own:
+                    for part in (file, self.phase_file(index, ".npz")):
+                        if part.is_file():
+                            shutil.copyfile(part, new.phases_dir / part.name)
             for name in (state["policy"], state["baseline"]):
                 shutil.copyfile(self.checkpoint_dir / name, new.checkpoint_dir / name)
             shutil.copyfile(self.state_path, new.state_path)
@@ -423,6 +510,7 @@ class RunDir:
                 "step": state["step"], "phase": state["phase"],
                 "train_iters": state.get("train_iters"), "sim_episodes": state.get("sim_episodes"),
                 "changed": {k: [old, new_value] for k, (old, new_value) in changed.items()},
+                "inherits": {"metrics_bytes": shared, "phase": first_own},
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 # a fork of a fork: the records before the parent's own fork step were
                 # written under the grandparent's settings

@@ -44,6 +44,7 @@ from multiprocessing.connection import Connection
 
 import numpy as np
 
+from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.tasks import HORIZON, episode_success
 
@@ -204,10 +205,10 @@ def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
     return out
 
 
-def _make_envs(task: str, robot: str, count: int, seed: int) -> list:
+def _make_envs(task: str, robot: str, count: int, seed: int, ik_max_step: float) -> list:
     from herd_core.env import make_env  # here, so importing this module stays cheap
 
-    return [make_env(task, robot, seed=seed + k) for k in range(count)]
+    return [make_env(task, robot, seed=seed + k, ik_max_step=ik_max_step) for k in range(count)]
 
 
 def _env_info(env) -> dict:
@@ -215,14 +216,15 @@ def _env_info(env) -> dict:
             "act_dim": int(env.action_space.shape[0]), "alpha_dim": int(env.space.dim)}
 
 
-def _worker_main(conn: Connection, task: str, robot: str, count: int, seed: int) -> None:
+def _worker_main(conn: Connection, task: str, robot: str, count: int, seed: int,
+                 ik_max_step: float) -> None:
     """A worker's life: build envs, then serve requests until "close" or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     from herd_core.mujoco_warnings import route_mujoco_warnings
 
     route_mujoco_warnings()  # this process is the sampler's own
     try:
-        envs = _make_envs(task, robot, count, seed)
+        envs = _make_envs(task, robot, count, seed, ik_max_step)
         conn.send(("ready", _env_info(envs[0])))
     except BaseException:
         conn.send(("error", traceback.format_exc()))
@@ -288,13 +290,15 @@ class Sampler:
     """
 
     def __init__(self, task: str, robot: str, workers: int = 2, seed: int = 0, *,
-                 envs_per_worker: int = 4, backend: str = "process") -> None:
+                 envs_per_worker: int = 4, backend: str = "process",
+                 ik_max_step: float = DEFAULT_IK_MAX_STEP) -> None:
         if workers < 0 or envs_per_worker < 1:
             raise ValueError(f"need workers >= 0 and envs_per_worker >= 1, got {workers}, "
                              f"{envs_per_worker}")
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
         self.task, self.robot = task, robot
+        self.ik_max_step = check_ik_max_step(ik_max_step)
         self.workers, self.seed = int(workers), int(seed)
         self.envs_per_worker = int(envs_per_worker)
         self.backend = backend if workers > 0 else "local"
@@ -308,7 +312,8 @@ class Sampler:
         self._ray_owned = False
         self._closed = False
         if self.workers == 0:
-            self._envs = _make_envs(task, robot, self.envs_per_worker, self.seed)
+            self._envs = _make_envs(task, robot, self.envs_per_worker, self.seed,
+                                    self.ik_max_step)
             self.info = _env_info(self._envs[0])
         elif backend == "ray":
             self._start_ray()
@@ -323,7 +328,7 @@ class Sampler:
             parent, child = ctx.Pipe()
             p = ctx.Process(target=_worker_main, name=f"herd-sampler-{k}", daemon=True,
                             args=(child, self.task, self.robot, self.envs_per_worker,
-                                  self.seed + 1000 * (k + 1)))
+                                  self.seed + 1000 * (k + 1), self.ik_max_step))
             p.start()
             child.close()  # so that the parent sees EOF if the worker dies
             self._procs.append(p)
@@ -348,7 +353,7 @@ class Sampler:
             self._ray_owned = True
         actor_cls = ray.remote(num_cpus=1)(_RayWorker)
         self._actors = [actor_cls.remote(self.task, self.robot, self.envs_per_worker,
-                                         self.seed + 1000 * (k + 1))
+                                         self.seed + 1000 * (k + 1), self.ik_max_step)
                         for k in range(self.workers)]
         self.info = ray.get([a.info.remote() for a in self._actors])[0]
 
@@ -524,8 +529,8 @@ class Sampler:
 class _RayWorker:
     """The Ray actor form of a worker process (same envs, same episode code)."""
 
-    def __init__(self, task: str, robot: str, count: int, seed: int) -> None:
-        self.envs = _make_envs(task, robot, count, seed)
+    def __init__(self, task: str, robot: str, count: int, seed: int, ik_max_step: float) -> None:
+        self.envs = _make_envs(task, robot, count, seed, ik_max_step)
 
     def info(self) -> dict:
         return _env_info(self.envs[0])

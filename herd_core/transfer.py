@@ -91,6 +91,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from herd_core.config import JsonConfig
+from herd_core.control import DEFAULT_IK_MAX_STEP
 from herd_core.deps import (
     beta_schedule,
     estimate_jacobian,
@@ -162,6 +163,10 @@ class TransferConfig(JsonConfig):
     # NPG keeps log_std at or above this after every update (mjrl's floor, the DAPG experts'
     # own). Raised in a fork, every action's exploration noise is lifted to it at once.
     min_log_std: float = -3.0
+    # The robot arm controller's step limit (rad per env step; herd_core.control). It bounds
+    # how fast the robot arm may follow the ADROIT arm command once the confinement opens; at
+    # α = 0 the confinement holds the arm and it changes nothing.
+    ik_max_step: float = DEFAULT_IK_MAX_STEP
     reward: str = "sparse"           # training reward; scratch may use "dense"
     # -- evaluation protocol --
     eval_episodes: int = 24
@@ -208,6 +213,8 @@ class TransferConfig(JsonConfig):
         need(self.step_size > 0, f"step_size must be > 0, got {self.step_size}")
         need(bool(np.isfinite(self.min_log_std)) and self.min_log_std <= 0,
              f"min_log_std must be a finite number <= 0 (std <= 1), got {self.min_log_std}")
+        need(bool(np.isfinite(self.ik_max_step)) and 0 < self.ik_max_step <= 1,
+             f"ik_max_step must lie in (0, 1] (rad per env step), got {self.ik_max_step}")
         need(0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "gamma and gae_lambda must lie in [0, 1]")
         need(len(self.policy_hidden) >= 1 and min(self.policy_hidden) >= 1, "bad policy_hidden")
         need(len(self.value_hidden) >= 1 and min(self.value_hidden) >= 1, "bad value_hidden")
@@ -678,7 +685,8 @@ def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
         from herd_core.sampler import Sampler
 
         sampler: SamplerLike = Sampler(cfg.task, cfg.robot, workers=cfg.workers, seed=cfg.seed,
-                                       envs_per_worker=cfg.envs_per_worker)
+                                       envs_per_worker=cfg.envs_per_worker,
+                                       ik_max_step=cfg.ik_max_step)
     else:
         sampler = sampler_factory(cfg)
     try:

@@ -42,8 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     route_mujoco_warnings()
     run = args.run
     cfg = run.config()
-    record_file = run.phases_dir / f"{args.phase:04d}.json"
-    policy_file = run.phases_dir / f"{args.phase:04d}.npz"
+    record_file = run.phase_file(args.phase)
+    policy_file = run.phase_file(args.phase, ".npz")
     if not record_file.is_file() or not policy_file.is_file():
         p.error(f"phase {args.phase} of {run.path} has no record or saved no policy")
     start = phase_robot(read_json(record_file))

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = run.config()
     rows = []
     for rec in run.phases():
-        policy_file = run.phases_dir / f"{rec['phase']:04d}.npz"
+        policy_file = run.phase_file(rec['phase'], ".npz")
         if (not first <= rec["phase"] <= last or rec.get("status") != "done"
                 or rec.get("success_rate") is None or not policy_file.is_file()):
             continue        # running, untrained (check passed) or without its policy

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     with Sampler(cfg["task"], cfg["robot"], workers=args.workers) as sampler:
         for phase in chosen:
             rec = phases[phase]
-            policy_file = run.phases_dir / f"{phase - 1:04d}.npz"
+            policy_file = run.phase_file(phase - 1, ".npz")
             if not policy_file.is_file():
                 print(f"phase {phase}: no policy file {policy_file.name} (an untrained phase)",
                       file=sys.stderr)

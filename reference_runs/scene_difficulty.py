@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         p.error(str(e))
     if args.on_phase is not None:
-        robot_file = run.phases_dir / f"{args.on_phase:04d}.json"
+        robot_file = run.phase_file(args.on_phase)
         if not robot_file.is_file():
             p.error(f"--on-phase: phase {args.on_phase} of {run.path} has no record")
         record = read_json(robot_file)

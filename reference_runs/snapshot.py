@@ -10,7 +10,12 @@ never part of this repository (the explorer replays the run's expert file for th
 ``app.runview.RunView.phase_policy``). Everything else in a run is herd's own output.
 
 A fork names its parent by the path it ran beside (``fork.json``); where the parent, or a
-parent's parent, is kept in the same folder, the copy names that copy instead.
+parent's parent, is kept in the same folder, the copy names that copy instead. A fork whose
+parent is kept here is kept as a fork that reads its history from it (``inherits``, see
+``herd_core.runs``), not as a second copy of that history: a fork made before forks shared
+their history is cut down to its own part once its first lines and finished phases are
+checked to be byte for byte the kept parent's (forks of a long run are tens of MB each
+otherwise).
 
 It refuses a run that a transfer is still writing (its metrics would run past the commit
 point), and a run whose resumable checkpoint is still the expert itself.
@@ -27,7 +32,7 @@ import numpy as np
 
 from herd_core.assets import dapg_policy_path
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import atomic_write_json, lock_holder, read_json
+from herd_core.runs import RunDir, atomic_write_bytes, atomic_write_json, lock_holder, read_json
 from herd_core.transfer import load_policy
 
 HERE = Path(__file__).resolve().parent
@@ -61,6 +66,7 @@ def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int
         else:
             kept += 1
     relink_parents(tmp / "fork.json", dest.parent)
+    share_history(tmp)
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
     return kept, dropped
@@ -80,6 +86,35 @@ def relink_parents(fork_file: Path, into: Path) -> None:
             level["parent"] = str(kept.resolve())
         level = level.get("parent_fork")
     atomic_write_json(fork_file, info)
+
+
+def share_history(fork_dir: Path) -> None:
+    """Cut a fork that holds a full copy of its history down to its own part, reading the rest
+    from its kept parent (``fork.json``'s ``inherits``); a fork that already shares, or whose
+    parent is not kept, stays as it is. SystemExit when the copy differs from the parent."""
+    fork_file = fork_dir / "fork.json"
+    if not fork_file.is_file():
+        return
+    info = read_json(fork_file)
+    parent = RunDir(info["parent"])
+    if "inherits" in info or not (parent.path / "config.json").is_file():
+        return
+    metrics = (fork_dir / "metrics.jsonl").read_bytes()
+    shared = len(b"".join(metrics.splitlines(keepends=True)[:int(info["step"])]))
+    if parent.metrics_bytes(0, shared) != metrics[:shared]:
+        raise SystemExit(f"{fork_dir}: its first {info['step']} metrics lines are not its "
+                         f"parent's ({parent.path})")
+    first_own = int(info["phase"])
+    for file in sorted((fork_dir / "phases").glob("[0-9][0-9][0-9][0-9].*")):
+        if int(file.stem) >= first_own:
+            continue
+        theirs = parent.phase_file(int(file.stem), file.suffix)
+        if not theirs.is_file() or file.read_bytes() != theirs.read_bytes():
+            raise SystemExit(f"{file} differs from its parent's {theirs}")
+        file.unlink()
+    atomic_write_bytes(fork_dir / "metrics.jsonl", metrics[shared:])
+    atomic_write_json(fork_file, {**info, "inherits": {"metrics_bytes": shared,
+                                                       "phase": first_own}})
 
 
 def main(argv: list[str] | None = None) -> int:

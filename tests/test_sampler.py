@@ -177,3 +177,31 @@ def test_ray_backend_gives_the_same_episodes(policy, local):
             s._run_ray([bad])
     assert _same(ref, got)
     assert (got.episodes, got.env_steps) == (3, 3 * H)
+
+
+def test_the_arm_controllers_step_limit_reaches_every_worker_and_binds_only_once_confinement_opens(
+        policy, local):
+    """ik_max_step (TransferConfig, the env, the sampler) caps the robot arm's DLS step. At
+    α = 0 the confinement holds the robot at home whatever the cap, so the source robot is
+    bit for bit the same; past it a wider cap lets the arm move further."""
+    dim = local.alpha_dim
+    alphas = np.stack([np.zeros(dim), np.full(dim, 0.95)])
+    seeds = np.array([4, 5])
+    with Sampler(TASK, ROBOT, workers=1, seed=7, envs_per_worker=2, ik_max_step=0.6) as wide:
+        assert wide.ik_max_step == 0.6
+        fast = wide.sample(policy, alphas, seeds, horizon=H)
+    with Sampler(TASK, ROBOT, workers=0, seed=7, envs_per_worker=2, ik_max_step=0.6) as here:
+        assert _same(fast, here.sample(policy, alphas, seeds, horizon=H))   # plumbed to workers
+    slow = local.sample(policy, alphas, seeds, horizon=H)
+    assert local.ik_max_step == 0.25
+    assert np.array_equal(fast.paths[0].obs, slow.paths[0].obs)             # α = 0: unchanged
+    assert not np.array_equal(fast.paths[1].obs, slow.paths[1].obs)         # evolved: it binds
+    env = make_env(TASK, ROBOT, ik_max_step=0.4)
+    assert env.ik_max_step == env.controller.max_step == 0.4
+    env.ik_max_step = 0.3
+    assert env.controller.max_step == 0.3
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=r"ik_max_step must lie in \(0, 1\]"):
+            Sampler(TASK, ROBOT, workers=0, ik_max_step=bad)
+        with pytest.raises(ValueError, match=r"ik_max_step must lie in \(0, 1\]"):
+            env.ik_max_step = bad

@@ -691,6 +691,25 @@ def test_snapshot_keeps_a_resumable_run_without_the_third_party_expert(tmp_path,
     assert snapshot.main([str(tmp_path / "child"), "--expert", str(dapg_expert),
                           "--into", str(elsewhere)]) == 0
     assert read_json(elsewhere / "child" / "fork.json")["parent"] == str(out.resolve())
+    # a fork from before forks shared their history holds a full copy of it: kept beside its
+    # kept parent, it is cut down to its own part and reads the same
+    legacy = tmp_path / "legacy"
+    shutil.copytree(tmp_path / "child", legacy)
+    child = RunDir(tmp_path / "child")
+    (legacy / "metrics.jsonl").write_bytes(child.metrics_bytes(0, child.metrics_size()))
+    for file in RunDir(out).phases_dir.iterdir():
+        shutil.copyfile(file, legacy / "phases" / file.name)
+    info = read_json(legacy / "fork.json")
+    del info["inherits"]
+    (legacy / "fork.json").write_text(json.dumps(info))
+    assert snapshot.main([str(legacy), "--expert", str(dapg_expert), "--into", str(into)]) == 0
+    kept = RunDir(into / "legacy")
+    assert kept.inherited() is not None and kept.metrics_path.stat().st_size == 0
+    assert kept.metrics() == child.metrics()
+    assert [p.name for p in kept.phase_files()] == [p.name for p in child.phase_files()]
+    (legacy / "metrics.jsonl").write_bytes(b"{}\n" + (legacy / "metrics.jsonl").read_bytes())
+    with pytest.raises(SystemExit, match="metrics lines are not its parent's"):
+        snapshot.main([str(legacy), "--expert", str(dapg_expert), "--into", str(into)])
     capsys.readouterr()
     # the copy resumes, and goes on exactly as the original does
     for run_dir in (out, copy):
@@ -871,9 +890,28 @@ def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_p
 
     # unchanged settings: going on from the fork is going on from the parent
     same = fork(parent.path, tmp_path / "same")
-    assert same.metrics_path.stat().st_size == state["metrics_bytes"]
+    # it shares the parent's history up to the checkpoint instead of copying it
+    assert same.metrics_size() == state["metrics_bytes"] and same.metrics_path.stat().st_size == 0
+    assert same.metrics_bytes(0, state["metrics_bytes"]) == \
+        parent.metrics_path.read_bytes()[:state["metrics_bytes"]]
+    assert [p.parent for p in same.phase_files() if int(p.stem) < state["phase"]] == \
+        [parent.phases_dir] * state["phase"]
+    assert all(int(p.stem) >= state["phase"] for p in same.phases_dir.iterdir())
     run(cfg, same.path, resume=True, sampler_factory=lambda c: FakeSampler())
     assert _no_timing(same.metrics()) == _no_timing(RunDir(tmp_path / "full").metrics())
+    assert [p.name for p in same.phase_files()] == [p.name for p in
+                                                    RunDir(tmp_path / "full").phase_files()]
+    # a fork of that fork reads through both; resumed, it is still the uninterrupted run
+    run(cfg.replace(max_iters=8), same.path, resume=True, sampler_factory=lambda c: FakeSampler())
+    after = fork(same.path, tmp_path / "after")
+    run(cfg, after.path, resume=True, sampler_factory=lambda c: FakeSampler())
+    assert _no_timing(after.metrics()) == _no_timing(RunDir(tmp_path / "full").metrics())
+    from app.runview import load_run
+
+    view = load_run(after.path)                  # the explorer reads it whole, and follows it
+    assert view.metrics == tuple(after.metrics()) and view.metrics_end == after.metrics_size()
+    assert view.phase_policy(0) == parent.phases_dir / "0000.npz"
+    assert load_run(after.path, previous=view).metrics == view.metrics
 
     # another evaluation protocol from the fork's first step on
     info = fork(parent.path, tmp_path / "stoch", eval_deterministic=False, q=0.5).fork_info()
@@ -906,9 +944,27 @@ def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_p
     grand = fork(tmp_path / "stoch", tmp_path / "grand", q=0.6)
     assert grand.fork_info()["parent_fork"]["changed"]["q"] == [0.667, 0.5]   # type: ignore[index]
     assert "24 stochastic episodes; q = 0.5" in format_status(run_status(grand.path))
-    RunDir(grand.path).truncate_metrics(len(b"".join(
-        grand.metrics_path.read_bytes().splitlines(keepends=True)[:info["step"]])))
-    assert "24 deterministic episodes; q = 0.667" in format_status(run_status(grand.path))
+    # a fork of a fork that has not stepped: its last evaluation is the first run's
+    early = fork(fork(parent.path, tmp_path / "mid", q=0.5).path, tmp_path / "early", q=0.6)
+    assert "24 deterministic episodes; q = 0.667" in format_status(run_status(early.path))
+
+
+def test_a_fork_reads_its_parent_beside_it_once_the_folders_move(tmp_path, npz_expert):
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=8)
+    run(cfg, tmp_path / "full", sampler_factory=lambda c: FakeSampler())
+    run(cfg.replace(max_iters=4), tmp_path / "here" / "p", sampler_factory=lambda c: FakeSampler())
+    fork(tmp_path / "here" / "p", tmp_path / "here" / "f")
+    shutil.move(tmp_path / "here", tmp_path / "clone")   # fork.json still names here/p
+    moved = RunDir(tmp_path / "clone" / "f")
+    assert moved.fork_info()["parent"] == str((tmp_path / "here" / "p").resolve())  # type: ignore[index]
+    run(cfg, moved.path, resume=True, sampler_factory=lambda c: FakeSampler())
+    assert _no_timing(moved.metrics()) == _no_timing(RunDir(tmp_path / "full").metrics())
+    shutil.rmtree(tmp_path / "clone" / "p")
+    with pytest.raises(FileNotFoundError, match="reads its history up to its fork step from its "
+                       "parent .*, which is not there"):
+        RunDir(moved.path).metrics()
 
 
 def test_a_fork_with_a_higher_log_std_floor_lifts_the_exploration_noise_from_its_first_step(
@@ -934,6 +990,36 @@ def test_a_fork_with_a_higher_log_std_floor_lifts_the_exploration_noise_from_its
         fork(tmp_path / "p", tmp_path / "g", min_log_std=float("nan"))
 
 
+def test_a_fork_with_another_arm_step_limit_samples_with_it_and_eval_reads_it(tmp_path, npz_expert,
+                                                                           capsys):
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=3)
+    seen = []
+
+    def factory(c):
+        seen.append(c.ik_max_step)
+        return FakeSampler()
+
+    run(cfg, tmp_path / "p", sampler_factory=factory)
+    info = fork(tmp_path / "p", tmp_path / "f", ik_max_step=0.3).fork_info()
+    assert info is not None and info["changed"] == {"ik_max_step": [0.25, 0.3]}
+    run(cfg.replace(ik_max_step=0.3, max_iters=4), tmp_path / "f", resume=True,
+        sampler_factory=factory)
+    assert seen == [0.25, 0.3]
+    assert RunDir(tmp_path / "f").config()["ik_max_step"] == 0.3
+    from herd_core.cli import _ik_max_step, build_parser
+
+    def asked(*argv):
+        return _ik_max_step(build_parser().parse_args(["eval", *argv]))
+
+    assert asked("--run", str(tmp_path / "f")) == 0.3          # a run's own setting
+    assert asked("--run", str(tmp_path / "p")) == 0.25
+    assert asked("--run", str(tmp_path / "f"), "--ik-max-step", "0.5") == 0.5
+    assert cli_main(["eval", "--run", str(tmp_path / "f"), "--ik-max-step", "2"]) == 2
+    assert "ik_max_step must lie in (0, 1]" in capsys.readouterr().err
+
+
 def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     from herd_core.transfer import fork
 
@@ -946,6 +1032,8 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
         (dict(parent=tmp_path / "p", out=tmp_path / "a", seed=3), ValueError, "a fork keeps seed"),
         (dict(parent=tmp_path / "p", out=tmp_path / "a", horizon=10), ValueError, "keeps horizon"),
         (dict(parent=tmp_path / "p", out=tmp_path / "a", q=1.5), ValueError, "q must lie"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", ik_max_step=0.0), ValueError,
+         r"ik_max_step must lie in \(0, 1\]"),
         (dict(parent=tmp_path / "p", out=tmp_path / "a", n_perturbations=39), ValueError,
          "n_perturbations = 39 < D = 40"),
         (dict(parent=tmp_path / "p", out=tmp_path / "a", colour=1), ValueError, "unknown settings"),
