@@ -324,12 +324,32 @@ class Explorer:
                           for k, g in enumerate(self.space.groups))),
                 title="α per group over phases", aspect=1.4, order=self._run_plot_order)
         # replay, estimates and training on the run's robots use the arm controller it ran with
-        self.env.ik_max_step = self._ik_max_step = float(
-            run.config.get("ik_max_step", DEFAULT_IK_MAX_STEP))
+        self._set_ik_max_step(float(run.config.get("ik_max_step", DEFAULT_IK_MAX_STEP)))
+        with self._writing_sliders():
+            self.ik_number.value = self._ik_max_step
         self._show_run(run)
         if len(run):
             self._show_phase(len(run) - 1)
         return True
+
+    def _set_ik_max_step(self, value: float) -> None:
+        """Simulation thread: the arm step limit of the replay's env and, from the next job on,
+        of the job thread's sampler."""
+        self.env.ik_max_step = value   # validates
+        self._ik_max_step = self.env.ik_max_step
+
+    def _on_ik_max_step(self, _: Any) -> None:
+        if getattr(self._syncing, "active", False):
+            return
+        value = float(self.ik_number.value)
+
+        def apply() -> None:
+            try:
+                self._set_ik_max_step(value)
+            except ValueError as e:
+                self._error("Arm step limit not set", str(e), self.summary_md)
+
+        self._enqueue(apply)
 
     def _show_run(self, run: RunView) -> None:
         """Simulation thread: the run's summary, curves and phase range (not its robot)."""
@@ -650,6 +670,10 @@ class Explorer:
             self.snap_button = gui.add_button("Snap to run phase", icon=viser.Icon.MAP_PIN,
                                               disabled=True,
                                               hint="the robot of the phase chosen in Run")
+            self.ik_number = gui.add_number(
+                "arm step limit", self._ik_max_step, min=0.01, max=1.0, step=0.01,
+                hint="rad per env step: how far the robot arm controller may move the arm in "
+                     "one step (TransferConfig.ik_max_step); a loaded run sets its own")
             self.sliders: dict[str, viser.GuiSliderHandle] = {}
             table = {r["name"]: r for r in self.space.table()}
             alpha = self.env.alpha
@@ -750,6 +774,7 @@ class Explorer:
 
         # Callbacks: every one only enqueues (see the module docstring). ---------------------
         self.progress_slider.on_update(self._on_progress)
+        self.ik_number.on_update(self._on_ik_max_step)
         self.source_button.on_click(lambda _: self._enqueue(lambda: self.set_all(0.0)))
         self.target_button.on_click(lambda _: self._enqueue(lambda: self.set_all(1.0)))
         self.snap_button.on_click(lambda _: self._enqueue(

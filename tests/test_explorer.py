@@ -656,6 +656,32 @@ def test_run_folder_shows_phases_and_scrubs_the_robot(ex: Explorer, tmp_path: Pa
         ex.follow_box.value = False
 
 
+def test_the_arm_step_limit_follows_the_number_and_the_loaded_run(ex: Explorer,
+                                                                   tmp_path: Path) -> None:
+    assert ex.env.ik_max_step == ex.ik_number.value == 0.25
+    ex.ik_number.value = 0.4
+    ex.settle()
+    assert ex.env.ik_max_step == ex.env.controller.max_step == 0.4
+    assert ex._ensure_sampler().ik_max_step == 0.4      # the jobs' sampler, rebuilt with it
+    ex.last_error = None
+    ex.ik_number.value = 0.0
+    ex.settle()
+    assert ex.last_error is not None and "ik_max_step must lie in (0, 1]" in ex.last_error
+    assert ex.env.ik_max_step == 0.4
+    from herd_core.runs import RunDir
+
+    for name, recorded, expected in (("fast", 0.3, 0.3), ("old", None, 0.25)):
+        config = {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": ex.space.dim}
+        if recorded is not None:
+            config["ik_max_step"] = recorded
+        RunDir.create(tmp_path / name, config)
+        ex.run_path.value = str(tmp_path / name)
+        ex.load_run_button.value = True
+        ex.settle()
+        assert ex.env.ik_max_step == ex.ik_number.value == expected, ex.run_md.content
+    assert ex._ensure_sampler().ik_max_step == 0.25
+
+
 def test_train_k_iterations_draws_the_success_curve(ex: Explorer) -> None:
     ex.progress_slider.value = 0.1
     ex.settle()
