@@ -157,6 +157,7 @@ class TrainSettings:
     gamma: float = 0.995
     gae_lambda: float = 0.97
     lambda1: float = 0.995
+    bootstrap_time_limit: bool = False   # TransferConfig's default for new runs
 
 
 @dataclass(frozen=True)
@@ -201,7 +202,8 @@ class Trainer:
         batch = sampler.sample(self.policy, robots, self.rng.integers(0, _SEED_HIGH, size=n),
                                False, settings.reward, horizon=settings.horizon)
         cfg = dataclasses.replace(NPGConfig(gamma=settings.gamma, gae_lambda=settings.gae_lambda,
-                                            step_size=settings.step_size),
+                                            step_size=settings.step_size,
+                                            bootstrap_time_limit=settings.bootstrap_time_limit),
                                   seed=self.iterations)
         self.policy = npg_iteration(self.policy, self.baseline, batch, cfg,
                                     fit_seed=int(self.rng.integers(_SEED_HIGH))).policy

@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 
 class JsonConfig:
-    """Mixin for frozen dataclass configs stored as ``config.json`` in a run folder."""
+    """Mixin for frozen dataclass configs stored as ``config.json`` in a run folder.
+
+    A setting added after runs were made is absent from their files; such a run used the
+    behaviour from before the setting, which is its default unless :attr:`ABSENT` names
+    another value (a setting whose default for new runs fixes the old behaviour).
+    """
+
+    ABSENT: ClassVar[dict[str, Any]] = {}
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)  # type: ignore[arg-type]
@@ -19,7 +26,7 @@ class JsonConfig:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown {cls.__name__} fields: {', '.join(sorted(unknown))}")
-        return cls(**d)
+        return cls(**{**cls.ABSENT, **d})
 
     @classmethod
     def defaults(cls) -> dict[str, Any]:
@@ -43,7 +50,7 @@ class JsonConfig:
                          may_change: tuple[str, ...]) -> list[str]:
         """The settings of ``asked`` that differ from a run's ``saved`` config.json, except
         ``may_change``. A setting added after the run started is absent from its file; the
-        run used what is now its default (new settings default to the old behaviour)."""
-        defaults = cls.defaults()
+        run used its old behaviour (the default, or :attr:`ABSENT`'s value)."""
+        defaults = {**cls.defaults(), **cls.ABSENT}
         return [k for k in asked if k not in may_change
                 and saved.get(k, defaults.get(k)) != asked[k]]

@@ -86,7 +86,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -131,6 +131,8 @@ def reaches(rate: float, threshold: float) -> bool:
 class TransferConfig(JsonConfig):
     """Everything a transfer run depends on; defaults are the paper's (table 5)."""
 
+    ABSENT: ClassVar[dict[str, Any]] = {"bootstrap_time_limit": True}
+
     task: str = "door"
     robot: str = "sawyer"
     method: str = "deps"
@@ -157,6 +159,10 @@ class TransferConfig(JsonConfig):
     step_size: float = 1e-4          # NPG normalised step
     gamma: float = 0.995
     gae_lambda: float = 0.97
+    # False: the 200-step time limit ends the task, V(s_T) = 0 (herd_core.rl.npg.NPGConfig);
+    # runs made before this setting bootstrapped there (ABSENT), which let their value
+    # baseline run away late in the transfer (to -15,000 where returns lie in [-20, 1,300]).
+    bootstrap_time_limit: bool = False
     policy_hidden: tuple[int, ...] = (32, 32)   # scratch policy
     value_hidden: tuple[int, ...] = (32, 32)    # value baseline
     scratch_init_log_std: float = 0.0
@@ -296,7 +302,8 @@ class _Loop:
         self.cfg, self.sampler, self.run, self.progress = cfg, sampler, run, progress
         self.D = sampler.alpha_dim
         self.npg_base = NPGConfig(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                                  step_size=cfg.step_size)
+                                  step_size=cfg.step_size,
+                                  bootstrap_time_limit=cfg.bootstrap_time_limit)
         self.session_start = time.perf_counter()
         self.wall_offset = 0.0
 

@@ -280,3 +280,39 @@ def test_baseline_state_dict_roundtrip(tmp_path) -> None:
     assert s1 == s2
     with pytest.raises(ValueError):
         MLPBaseline.from_state_dict({"header": np.zeros(3, dtype=np.uint8)})
+
+
+def test_the_time_limit_ends_the_task_unless_bootstrapping_is_asked_for() -> None:
+    """value_targets with bootstrap_time_limit=False: a path the time limit cut gets the Monte
+    Carlo returns of its own rewards, whatever V says at s_T (with the baseline's time
+    features V(s, T) is an extrapolation that bootstrapping fed back into the targets)."""
+    from types import SimpleNamespace
+
+    from herd_core.rl.gae import discounted_returns
+    from herd_core.rl.iteration import value_targets
+
+    class Constant:
+        def predict(self, obs, t):
+            return np.full(len(obs), -15000.0)
+
+    rewards = np.array([-0.1, -0.1, 10.0, -0.1])
+    path = SimpleNamespace(rewards=rewards, length=4, terminated=False,
+                           last_obs=np.zeros(3))
+    batch = SimpleNamespace(obs=np.zeros((4, 3)), steps=np.arange(4), paths=[path])
+    _, cut = value_targets(Constant(), batch, 0.995, 0.97, bootstrap_time_limit=False)
+    np.testing.assert_array_equal(cut, discounted_returns(rewards, 0.995))
+    _, boot = value_targets(Constant(), batch, 0.995, 0.97, bootstrap_time_limit=True)
+    np.testing.assert_allclose(boot, discounted_returns(rewards, 0.995, -15000.0))
+    assert boot[-1] < -14000 and cut[-1] == -0.1
+    assert NPGConfig().bootstrap_time_limit   # herd's behaviour before, for old runs
+
+
+def test_runs_from_before_a_setting_keep_their_old_behaviour() -> None:
+    from herd_core.transfer import TransferConfig
+
+    assert not TransferConfig(expert="x").bootstrap_time_limit          # new runs
+    old = TransferConfig.from_json({"expert": "x"})                      # a file without it
+    assert old.bootstrap_time_limit
+    assert TransferConfig.changed_settings({"expert": "x"}, old.to_json(), ()) == []
+    assert TransferConfig.changed_settings(
+        {"expert": "x"}, TransferConfig(expert="x").to_json(), ()) == ["bootstrap_time_limit"]

@@ -25,12 +25,13 @@ class IterationUpdate:
     returns: np.ndarray
 
 
-def value_targets(baseline: MLPBaseline, batch, gamma: float, gae_lambda: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """GAE advantages and bootstrapped returns of every step of ``batch`` (a sampler Batch).
+def value_targets(baseline: MLPBaseline, batch, gamma: float, gae_lambda: float,
+                  bootstrap_time_limit: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """GAE advantages and returns of every step of ``batch`` (a sampler Batch).
 
-    Truncated paths bootstrap with V of the state after their last action, predicted in the
-    same call as the per-step values.
+    With ``bootstrap_time_limit`` truncated paths bootstrap with V of the state after their
+    last action, predicted in the same call as the per-step values; without, every path ends
+    its task where it stops (``NPGConfig.bootstrap_time_limit``).
     """
     obs, steps = batch.obs, batch.steps
     last_obs = np.stack([p.last_obs for p in batch.paths])
@@ -40,7 +41,8 @@ def value_targets(baseline: MLPBaseline, batch, gamma: float, gae_lambda: float
     paths, start = [], 0
     for p, lv in zip(batch.paths, last_values, strict=True):
         paths.append({"rewards": p.rewards, "values": values[start:start + p.length],
-                      "terminated": p.terminated, "last_value": float(lv)})
+                      "terminated": p.terminated or not bootstrap_time_limit,
+                      "last_value": float(lv)})
         start += p.length
     return batch_targets(paths, gamma, gae_lambda)
 
@@ -48,7 +50,8 @@ def value_targets(baseline: MLPBaseline, batch, gamma: float, gae_lambda: float
 def npg_iteration(policy: GaussianMLPPolicy, baseline: MLPBaseline, batch, config: NPGConfig,
                   *, fit_seed: int, extra_grad: np.ndarray | None = None) -> IterationUpdate:
     """NPG step on ``batch`` (optionally with an extra gradient term, DAPG's), then refit V."""
-    adv, returns = value_targets(baseline, batch, config.gamma, config.gae_lambda)
+    adv, returns = value_targets(baseline, batch, config.gamma, config.gae_lambda,
+                                 config.bootstrap_time_limit)
     new_policy, stats = npg_update(policy, batch.obs, batch.act, adv, config, extra_grad=extra_grad)
     fit = baseline.fit(batch.obs, batch.steps, returns, seed=fit_seed)
     return IterationUpdate(policy=new_policy, stats=stats, fit=fit, advantages=adv, returns=returns)

@@ -46,6 +46,12 @@ class NPGConfig:
     cg_tol: float = 1e-10  # on the squared residual, as mjrl
     hvp_sample_frac: float = 1.0
     whiten_advantages: bool = True
+    # For herd_core.rl.iteration.value_targets: whether a path that the time limit cut
+    # bootstraps its returns and last advantage with V(s_T). With the baseline's time
+    # features V(s, T) is never fitted (no sample has t = T), so bootstrapping feeds the
+    # network's own extrapolation back into its targets; False treats the time limit as the
+    # end of the task (V(s_T) = 0), as mjrl's returns do. True was herd's behaviour before.
+    bootstrap_time_limit: bool = True
     # Only used to subsample the Fisher batch when hvp_sample_frac < 1; vary it per iteration
     # (e.g. the iteration number) or every update draws the same row positions.
     seed: int = 0
