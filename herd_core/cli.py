@@ -31,7 +31,8 @@ class CLIError(Exception):
     """A user error: printed as ``herd: error: ...`` with exit code 2, no traceback."""
 
 
-def _bool(text: str) -> bool:
+def bool_argument(text: str) -> bool:
+    """argparse type: true/false, yes/no, on/off, 1/0 (also ``herd expert``'s)."""
     low = text.strip().lower()
     if low in ("1", "true", "yes", "on"):
         return True
@@ -40,7 +41,8 @@ def _bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
 
 
-def _int_tuple(text: str) -> tuple[int, ...]:
+def int_tuple(text: str) -> tuple[int, ...]:
+    """argparse type: comma-separated integers (also ``herd expert``'s)."""
     try:
         return tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
@@ -98,9 +100,9 @@ def _override_arguments(g) -> None:
     for name, default in _override_fields():
         flag = "--" + name.replace("_", "-")
         if isinstance(default, bool):
-            g.add_argument(flag, type=_bool, metavar="BOOL", help=f"default {default}")
+            g.add_argument(flag, type=bool_argument, metavar="BOOL", help=f"default {default}")
         elif isinstance(default, tuple):
-            g.add_argument(flag, type=_int_tuple, metavar="N,N",
+            g.add_argument(flag, type=int_tuple, metavar="N,N",
                            help=f"default {','.join(map(str, default))}")
         elif isinstance(default, (int, float, str)):
             g.add_argument(flag, type=type(default), help=f"default {default}")

@@ -56,7 +56,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -101,6 +101,8 @@ def dapg_rewards(task: str, path) -> np.ndarray:
 class ExpertConfig(JsonConfig):
     """Everything an expert run depends on. Defaults: hand_dapg's DAPG config, DAPG paper λ."""
 
+    ABSENT: ClassVar[dict[str, Any]] = {"bootstrap_time_limit": True}
+
     task: str = "door"
     robot: str = "sawyer"            # where the ADROIT hand is trained: "adroit" (gym's scene,
                                      # the hand alone) or the assembly whose α = 0 it is
@@ -125,6 +127,7 @@ class ExpertConfig(JsonConfig):
     step_size: float = 0.05          # NPG normalised step (rl_step_size)
     gamma: float = 0.995
     gae_lambda: float = 0.97
+    bootstrap_time_limit: bool = False   # as TransferConfig's (runs made before it: True)
     value_hidden: tuple[int, ...] = (32, 32)
     reward: str = "dapg"             # "dapg" (-v0 shaped reward), "dense" (-v1), "sparse"
     # -- evaluation (deterministic mean action, success = > 25 success steps) --
@@ -257,7 +260,8 @@ class _ExpertLoop:
         self.curriculum = curriculum
         self.demo_obs, self.demo_act = demo_obs, demo_act
         self.alpha = np.zeros(sampler.alpha_dim)
-        self.npg = NPGConfig(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, step_size=cfg.step_size)
+        self.npg = NPGConfig(gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, step_size=cfg.step_size,
+                             bootstrap_time_limit=cfg.bootstrap_time_limit)
         self.weights = cfg.dapg_weights()
         self.session_start = time.perf_counter()
         self.wall_offset = 0.0

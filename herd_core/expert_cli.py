@@ -35,14 +35,9 @@ def _override_fields() -> list[tuple[str, Any]]:
             for f in fields(ExpertConfig) if f.name not in _DEDICATED]
 
 
-def _int_tuple(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from herd_core.cli import bool_argument, int_tuple  # here: herd_core.cli imports this module
+
     p.add_argument("--task", required=True,
                    help="door | hammer | relocate (with --demos) or ycb:<object> (with "
                    "--visual-demo), e.g. ycb:006_mustard_bottle")
@@ -68,8 +63,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         if name == "stop_success":
             g.add_argument(flag, type=float, help="end once an evaluation reaches this success "
                            "rate (default: run all iterations)")
+        elif isinstance(default, bool):
+            g.add_argument(flag, type=bool_argument, metavar="BOOL", help=f"default {default}")
         elif isinstance(default, tuple):
-            g.add_argument(flag, type=_int_tuple, metavar="N,N",
+            g.add_argument(flag, type=int_tuple, metavar="N,N",
                            help=f"default {','.join(map(str, default))}")
         elif isinstance(default, (int, float, str)) and not isinstance(default, bool):
             g.add_argument(flag, type=type(default), help=f"default {default}")
