@@ -1066,6 +1066,30 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     assert "eval_episodes 24 → 48" in out and f"herd transfer --out {tmp_path / 'a'} --resume" in out
 
 
+def test_value_baseline_sets_v_beside_the_monte_carlo_returns(tmp_path, capsys):
+    from herd_core.rl.baseline import MLPBaseline
+
+    script = _reference_runs_script("value_baseline")
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D, "ik_max_step": 0.3})
+    with pytest.raises(SystemExit, match="no checkpoint yet"):
+        script.main([str(run_dir.path), "--horizon", "5"])
+    run_dir.save_checkpoint(3, {"step": 3}, GaussianMLPPolicy.random(OBS, ACT, seed=0),
+                            MLPBaseline(OBS, seed=1).state_dict())
+    with pytest.raises(SystemExit, match="no phase yet"):
+        script.main([str(run_dir.path), "--horizon", "5"])
+    run_dir.write_phase(0, {"phase": 0, "alpha_start": [0.0] * D, "target": [0.5] * D})
+    rows = script.value_rows(run_dir, episodes=2, seed=0, horizon=5)
+    assert "2 sampled episodes" in rows[0] and "bootstrap_time_limit True" in rows[0]
+    # sparse rewards of failing steps only: every return is -0.1 times a discounted count
+    low, high = (float(x) for x in rows[1].split(": ")[1].split(" to "))
+    assert low == -0.5 and high == -0.1          # 5 steps: -0.1 * (1 + ... + 0.995^4) to -0.1
+    assert rows[3].startswith("  RMS(V − return): all steps")
+    assert script.main([str(run_dir.path), "--horizon", "5", "--episodes", "1"]) == 0
+    assert "1 sampled episodes" in capsys.readouterr().out
+    assert list(run_dir.path.iterdir()) and not (run_dir.path / "result.json").exists()
+
+
 def test_exploration_noise_plays_the_same_scenes_at_each_arm_log_std(tmp_path, capsys):
     script = _reference_runs_script("exploration_noise")
     policy = GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0)
