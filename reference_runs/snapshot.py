@@ -67,6 +67,7 @@ def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int
             kept += 1
     relink_parents(tmp / "fork.json", dest.parent)
     share_history(tmp)
+    kept = len(list((tmp / "phases").glob("*.npz")))   # a shared history's are the parent's
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
     return kept, dropped
