@@ -15,7 +15,7 @@ parent is kept here is kept as a fork that reads its history from it (``inherits
 ``herd_core.runs``), not as a second copy of that history: a fork made before forks shared
 their history is cut down to its own part once its first lines and finished phases are
 checked to be byte for byte the kept parent's (forks of a long run are tens of MB each
-otherwise).
+otherwise). A fork whose parent is not kept here gets its whole history copied in.
 
 It refuses a run that a transfer is still writing (its metrics would run past the commit
 point), and a run whose resumable checkpoint is still the expert itself.
@@ -58,6 +58,8 @@ def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(run, tmp, ignore=shutil.ignore_patterns(".lock", "*.tmp*"))
+    relink_parents(tmp / "fork.json", dest.parent)
+    settle_history(tmp, dest.parent)
     kept = dropped = 0
     for f in sorted((tmp / "phases").glob("*.npz")):
         if same_policy(GaussianMLPPolicy.load(f), expert):
@@ -65,9 +67,6 @@ def snapshot(run: Path, dest: Path, expert: GaussianMLPPolicy) -> tuple[int, int
             dropped += 1
         else:
             kept += 1
-    relink_parents(tmp / "fork.json", dest.parent)
-    share_history(tmp)
-    kept = len(list((tmp / "phases").glob("*.npz")))   # a shared history's are the parent's
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
     return kept, dropped
@@ -89,17 +88,38 @@ def relink_parents(fork_file: Path, into: Path) -> None:
     atomic_write_json(fork_file, info)
 
 
-def share_history(fork_dir: Path) -> None:
-    """Cut a fork that holds a full copy of its history down to its own part, reading the rest
-    from its kept parent (``fork.json``'s ``inherits``); a fork that already shares, or whose
-    parent is not kept, stays as it is. SystemExit when the copy differs from the parent."""
+def settle_history(fork_dir: Path, into: Path) -> None:
+    """A kept fork reads its history from its parent only where that parent is kept in
+    ``into`` too. A fork that holds a full copy of its history is cut down to its own part
+    when its parent is kept there (its first lines and finished phases checked byte for byte
+    against the parent's; SystemExit when they differ); a fork that shares its history with a
+    parent that is not kept there gets the history copied in, so the copy outlives the
+    machine that parent is on."""
     fork_file = fork_dir / "fork.json"
     if not fork_file.is_file():
         return
     info = read_json(fork_file)
     parent = RunDir(info["parent"])
-    if "inherits" in info or not (parent.path / "config.json").is_file():
-        return
+    kept_beside = parent.path.parent.resolve() == into.resolve() and \
+        (parent.path / "config.json").is_file()
+    if "inherits" in info and not kept_beside:
+        _copy_history_in(RunDir(fork_dir), info)
+    elif "inherits" not in info and kept_beside:
+        _cut_history_down(fork_dir, parent, info)
+
+
+def _copy_history_in(fork: RunDir, info: dict) -> None:
+    whole = fork.metrics_bytes(0, fork.metrics_size())
+    for file in fork.phase_files():
+        if file.parent != fork.phases_dir:
+            for part in (file, file.with_suffix(".npz")):
+                if part.is_file():
+                    shutil.copyfile(part, fork.phases_dir / part.name)
+    atomic_write_bytes(fork.metrics_path, whole)
+    atomic_write_json(fork.fork_path, {k: v for k, v in info.items() if k != "inherits"})
+
+
+def _cut_history_down(fork_dir: Path, parent: RunDir, info: dict) -> None:
     metrics = (fork_dir / "metrics.jsonl").read_bytes()
     shared = len(b"".join(metrics.splitlines(keepends=True)[:int(info["step"])]))
     if parent.metrics_bytes(0, shared) != metrics[:shared]:
@@ -110,12 +130,14 @@ def share_history(fork_dir: Path) -> None:
         if int(file.stem) >= first_own:
             continue
         theirs = parent.phase_file(int(file.stem), file.suffix)
-        if not theirs.is_file() or file.read_bytes() != theirs.read_bytes():
+        if theirs.is_file() and file.read_bytes() != theirs.read_bytes():
             raise SystemExit(f"{file} differs from its parent's {theirs}")
-        file.unlink()
+        if file.suffix == ".json" and not theirs.is_file():
+            raise SystemExit(f"{file}: its parent has no {theirs}")
+        file.unlink()   # an .npz the parent left out is the expert, left out here too
     atomic_write_bytes(fork_dir / "metrics.jsonl", metrics[shared:])
-    atomic_write_json(fork_file, {**info, "inherits": {"metrics_bytes": shared,
-                                                       "phase": first_own}})
+    atomic_write_json(fork_dir / "fork.json", {**info, "inherits": {"metrics_bytes": shared,
+                                                                     "phase": first_own}})
 
 
 def main(argv: list[str] | None = None) -> int:

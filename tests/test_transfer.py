@@ -686,11 +686,18 @@ def test_snapshot_keeps_a_resumable_run_without_the_third_party_expert(tmp_path,
                           "--into", str(into)]) == 0
     assert read_json(into / "child" / "fork.json")["parent"] == str(copy.resolve())
     assert read_json(tmp_path / "child" / "fork.json")["parent"] == str(out.resolve())
+    assert (into / "child" / "metrics.jsonl").stat().st_size == 0     # shares the copy's
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     assert snapshot.main([str(tmp_path / "child"), "--expert", str(dapg_expert),
                           "--into", str(elsewhere)]) == 0
-    assert read_json(elsewhere / "child" / "fork.json")["parent"] == str(out.resolve())
+    alone = read_json(elsewhere / "child" / "fork.json")
+    assert alone["parent"] == str(out.resolve())
+    # its parent is not kept there: the copy holds its whole history, and reads it alone
+    assert "inherits" not in alone
+    assert RunDir(elsewhere / "child").metrics() == RunDir(tmp_path / "child").metrics()
+    assert [p.parent for p in RunDir(elsewhere / "child").phase_files()] == \
+        [elsewhere / "child" / "phases"] * len(RunDir(tmp_path / "child").phase_files())
     # a fork from before forks shared their history holds a full copy of it: kept beside its
     # kept parent, it is cut down to its own part and reads the same
     legacy = tmp_path / "legacy"
@@ -947,6 +954,26 @@ def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_p
     # a fork of a fork that has not stepped: its last evaluation is the first run's
     early = fork(fork(parent.path, tmp_path / "mid", q=0.5).path, tmp_path / "early", q=0.6)
     assert "24 deterministic episodes; q = 0.667" in format_status(run_status(early.path))
+
+
+def test_a_kept_fork_whose_parent_is_not_kept_holds_its_whole_history(tmp_path, npz_expert):
+    from herd_core.transfer import fork
+
+    snapshot = _reference_runs_script("snapshot")
+    cfg = _fake_cfg(npz_expert, max_iters=4)
+    run(cfg, tmp_path / "p", sampler_factory=lambda c: FakeSampler())
+    f = fork(tmp_path / "p", tmp_path / "f")
+    assert f.inherited() is not None and f.phase_files()
+    (tmp_path / "kept").mkdir()
+    assert snapshot.main([str(f.path), "--expert", str(npz_expert), "--into",
+                          str(tmp_path / "kept")]) == 0
+    kept = RunDir(tmp_path / "kept" / "f")
+    assert kept.inherited() is None and kept.metrics() == f.metrics()
+    assert [p.name for p in kept.phase_files()] == [p.name for p in f.phase_files()]
+    assert all(p.parent == kept.phases_dir for p in kept.phase_files())
+    shutil.rmtree(tmp_path / "p")                    # the machine it ran on is gone
+    run(cfg.replace(max_iters=6), kept.path, resume=True, sampler_factory=lambda c: FakeSampler())
+    assert kept.metrics()[-1]["train_iters"] == 6
 
 
 def test_a_fork_reads_its_parent_beside_it_once_the_folders_move(tmp_path, npz_expert):
