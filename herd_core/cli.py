@@ -550,6 +550,10 @@ def format_status(st, phases: int = 0) -> str:
         lines.append(f"  forked from {f.get('parent')} at step {f.get('step'):,} (phase "
                      f"{f.get('phase')}, {f.get('train_iters') or 0:,} iterations): "
                      f"{fork_changes_text(f)}")
+    if transfer and c.get("bootstrap_time_limit", True):   # absent: a run from before it
+        lines.append("  value targets bootstrapped at the time limit, which let late "
+                     "baselines run away (check: reference_runs/value_baseline.py RUN; a "
+                     "fork with --bootstrap-time-limit false ends them there)")
     if transfer:
         lines += _transfer_lines(st)
     elif last.get("curriculum_stage") is not None:
