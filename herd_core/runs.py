@@ -150,7 +150,8 @@ class RunDir:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._inherited: tuple[RunDir, int, int] | None | bool = False   # False: not read yet
+        self._inherited: tuple[RunDir, int, int] | None = None
+        self._inherited_read = False   # fork.json is read once, on first use
 
     # paths
     @property
@@ -256,13 +257,14 @@ class RunDir:
     def inherited(self) -> tuple[RunDir, int, int] | None:
         """(parent, metrics bytes, first own phase) of a fork that reads its history from its
         parent (see the module docstring), or None for a run that holds all of its own."""
-        if self._inherited is False:
-            info = self.fork_info()
-            share = info.get("inherits") if info is not None else None
-            self._inherited = None if share is None else (
-                self._find_parent(str(info["parent"])),   # type: ignore[index]
-                int(share["metrics_bytes"]), int(share["phase"]))
-        return self._inherited   # type: ignore[return-value]
+        if not self._inherited_read:
+            info = self.fork_info() or {}
+            share = info.get("inherits")
+            if share is not None:
+                self._inherited = (self._find_parent(str(info["parent"])),
+                                   int(share["metrics_bytes"]), int(share["phase"]))
+            self._inherited_read = True
+        return self._inherited
 
     def _find_parent(self, recorded: str) -> RunDir:
         for candidate in (Path(recorded), self.path.parent / Path(recorded).name):
