@@ -91,7 +91,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 from herd_core.config import JsonConfig
-from herd_core.control import DEFAULT_IK_MAX_STEP
+from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
 from herd_core.deps import (
     beta_schedule,
     estimate_jacobian,
@@ -219,8 +219,7 @@ class TransferConfig(JsonConfig):
         need(self.step_size > 0, f"step_size must be > 0, got {self.step_size}")
         need(bool(np.isfinite(self.min_log_std)) and self.min_log_std <= 0,
              f"min_log_std must be a finite number <= 0 (std <= 1), got {self.min_log_std}")
-        need(bool(np.isfinite(self.ik_max_step)) and 0 < self.ik_max_step <= 1,
-             f"ik_max_step must lie in (0, 1] (rad per env step), got {self.ik_max_step}")
+        check_ik_max_step(self.ik_max_step)   # the controller's own rule
         need(0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "gamma and gae_lambda must lie in [0, 1]")
         need(len(self.policy_hidden) >= 1 and min(self.policy_hidden) >= 1, "bad policy_hidden")
         need(len(self.value_hidden) >= 1 and min(self.value_hidden) >= 1, "bad value_hidden")
