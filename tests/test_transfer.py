@@ -1197,3 +1197,39 @@ def test_scene_difficulty_counts_each_scene_over_repeats(tmp_path, capsys):
     with pytest.raises(SystemExit):
         script.main([str(tmp_path / "r"), "--phase", "1"])
     assert "phase 1 of" in capsys.readouterr().err
+
+
+def test_arm_response_lag_finds_a_known_delay():
+    script = _reference_runs_script("arm_response")
+    t = np.arange(60, dtype=np.float64)
+    reference = np.tanh((t - 10) / 4)            # a move, as the arm makes one
+    assert script.lag_steps(reference, reference) == 0
+    assert script.lag_steps(np.tanh((t - 15) / 4), reference) == 5
+    assert script.lag_steps(np.tanh((t - 40) / 4), reference, max_lag=20) == -1   # > max_lag
+
+
+def test_arm_response_replays_the_source_bit_for_bit_at_alpha_zero(tmp_path, capsys):
+    script = _reference_runs_script("arm_response")
+    policy_path = tmp_path / "p.npz"
+    GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0).save(policy_path)
+    assert script.main(["--policy", str(policy_path), "--alpha", "0", "--alpha", "1",
+                        "--ik-max-step", "0.25,1", "--episodes", "1", "--steps", "10"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("door → sawyer: 1 scenes (seeds 800–800)")
+    assert re.fullmatch(r"  F\(0\): peak speed ARTz [.\d]+ m/s, ARRx [.\d]+ rad/s, "
+                        r"ARRy [.\d]+ rad/s, ARRz [.\d]+ rad/s", lines[1])
+    # F(0) replayed open loop is F(0): the same path, so no lag and no deviation
+    assert lines[2].strip() == "‖α‖/‖1‖ 0.000 (α from 0.00 to 0.00), arm step limit 0.25:"
+    for line in lines[3:7]:
+        assert line.strip().endswith("(100% of F(0)'s), lag 0 steps, RMS from F(0)'s path 0.000")
+    assert lines[12].strip() == "‖α‖/‖1‖ 1.000 (α from 1.00 to 1.00), arm step limit 0.25:"
+    assert len(lines) == 2 + 4 * 5
+    for bad, message in ((["--episodes", "0"], "--episodes >= 1"),
+                         (["--steps", "1"], "--steps must lie in [2, 200]"),
+                         (["--ik-max-step", "2"], "ik_max_step must lie in (0, 1]"),
+                         (["--alpha", "1.5"], "alpha must be 40 numbers in [0, 1]"),
+                         (["--robot", "ur5"], "invalid choice"),
+                         (["--policy", str(tmp_path / "missing.npz")], "policy file not found")):
+        with pytest.raises(SystemExit):
+            script.main(bad if bad[0] == "--policy" else ["--policy", str(policy_path), *bad])
+        assert message in capsys.readouterr().err
