@@ -268,11 +268,10 @@ def _ik_max_step(args: argparse.Namespace) -> float:
     from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
     from herd_core.runs import RunDir
 
-    value = args.ik_max_step
-    if value is None and args.run is not None:
-        value = RunDir.read_only(args.run).config().get("ik_max_step")
     try:
-        return check_ik_max_step(DEFAULT_IK_MAX_STEP if value is None else value)
+        if args.ik_max_step is None and args.run is not None:
+            return RunDir.read_only(args.run).ik_max_step()
+        return check_ik_max_step(DEFAULT_IK_MAX_STEP if args.ik_max_step is None else args.ik_max_step)
     except ValueError as e:
         raise CLIError(str(e)) from None
 

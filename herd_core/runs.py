@@ -245,6 +245,15 @@ class RunDir:
         cfg.pop("format", None)
         return cfg
 
+    def ik_max_step(self) -> float:
+        """The robot arm controller's step limit this run simulates with
+        (``TransferConfig.ik_max_step``; runs made before that setting have the default).
+        Whatever replays a run's robots must use it: the limit is part of the robot's
+        dynamics once the confinement opens."""
+        from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
+
+        return check_ik_max_step(self.config().get("ik_max_step", DEFAULT_IK_MAX_STEP))
+
     def check_matches(self, expected: Mapping[str, Any], keys: tuple[str, ...]) -> None:
         """Raise ValueError naming every ``keys`` entry where this run differs from ``expected``."""
         saved = self.config()

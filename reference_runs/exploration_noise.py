@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         p.error(str(e))
     alpha = phase_robot(record)
-    env = make_env(cfg["task"], cfg["robot"], alpha=alpha)
+    env = make_env(cfg["task"], cfg["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
     arm = list(env.task.arm_joints)
     seeds = args.seed + np.arange(args.episodes)
 

@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"phase {args.phase} of {run.path} has no record or saved no policy")
     start = phase_robot(read_json(record_file))
     policy = GaussianMLPPolicy.load(policy_file)
-    env = make_env(cfg["task"], cfg["robot"])
+    env = make_env(cfg["task"], cfg["robot"], ik_max_step=run.ik_max_step())
     dim = start.size
     for t in fractions:
         alpha = start + t * (1.0 - start)

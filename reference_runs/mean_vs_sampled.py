@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         p.error(str(e))
     alpha, where = phase_robot(record), f"phase {record['phase']}'s robot"
-    env = make_env("door", cfg["robot"], alpha=alpha)
+    env = make_env("door", cfg["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
     parts = robot_parts(env)
     unknown = sorted(set(args.no_contact) - set(parts.values()))
     if unknown:

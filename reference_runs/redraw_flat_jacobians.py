@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         chosen = [k for k, rec in phases.items() if np.ptp(rec["jacobian_rho"]) == 0]
     k = int(cfg.get("jacobian_episodes", 1))
-    with Sampler(cfg["task"], cfg["robot"], workers=args.workers) as sampler:
+    with Sampler(cfg["task"], cfg["robot"], workers=args.workers,
+                 ik_max_step=run.ik_max_step()) as sampler:
         for phase in chosen:
             rec = phases[phase]
             policy_file = run.phase_file(phase - 1, ".npz")

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--on-phase: phase {args.on_phase} of {run.path} has no record")
         record = read_json(robot_file)
     alpha = phase_robot(record)
-    env = make_env("door", cfg["robot"], alpha=alpha)
+    env = make_env("door", cfg["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
     seeds = args.seed + np.arange(args.episodes)
     sampled = np.zeros((args.repeats, args.episodes), dtype=bool)
     mean = np.zeros(args.episodes, dtype=bool)

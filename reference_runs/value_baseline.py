@@ -42,7 +42,7 @@ def value_rows(run: RunDir, episodes: int, seed: int, horizon: int = HORIZON,
     alpha = phase_robot(read_json(files[-1]))
     gamma = float(cfg.get("gamma", 0.995))
     with Sampler(str(cfg["task"]), str(cfg["robot"]), workers=workers, seed=seed,
-                 ik_max_step=float(cfg.get("ik_max_step", 0.25))) as sampler:
+                 ik_max_step=run.ik_max_step()) as sampler:
         batch = sampler.sample(policy, np.repeat(alpha[None], episodes, axis=0),
                                seed + np.arange(episodes), horizon=horizon)
     v_all, mc_all, t_all, v_end = [], [], [], []

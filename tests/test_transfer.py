@@ -1233,3 +1233,39 @@ def test_arm_response_replays_the_source_bit_for_bit_at_alpha_zero(tmp_path, cap
         with pytest.raises(SystemExit):
             script.main(bad if bad[0] == "--policy" else ["--policy", str(policy_path), *bad])
         assert message in capsys.readouterr().err
+
+
+def test_run_ik_max_step_is_the_runs_own_or_the_default_for_older_runs(tmp_path):
+    from herd_core.control import DEFAULT_IK_MAX_STEP
+
+    base = {"task": "door", "robot": "sawyer", "method": "deps", "seed": 0, "alpha_dim": D}
+    assert RunDir.create(tmp_path / "old", base).ik_max_step() == DEFAULT_IK_MAX_STEP
+    assert RunDir.create(tmp_path / "new", base | {"ik_max_step": 0.4}).ik_max_step() == 0.4
+    with pytest.raises(ValueError, match="ik_max_step must lie in"):
+        RunDir.create(tmp_path / "bad", base | {"ik_max_step": 3.0}).ik_max_step()
+
+
+@pytest.mark.parametrize("name", ["exploration_noise", "scene_difficulty", "mean_vs_sampled"])
+def test_reference_scripts_replay_a_run_with_its_own_arm_step_limit(tmp_path, monkeypatch, name):
+    """The step limit is part of an evolved robot's dynamics: a script that plays a run's
+    robots with the default limit measures another robot than the run trained on."""
+    script = _reference_runs_script(name)
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D, "ik_max_step": 0.4})
+    run_dir.write_phase(1, {"phase": 1, "status": "training", "alpha_start": [0.0] * D,
+                            "target": [0.25] * D})
+    run_dir.save_checkpoint(3, {"train_iters": 3, "metrics_bytes": 0},
+                            GaussianMLPPolicy.random(OBS, ACT, seed=0), {"w": np.zeros(1)})
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def make_env(*args, **kwargs):
+        seen.update(kwargs)
+        raise Stop
+
+    monkeypatch.setattr(script, "make_env", make_env)
+    with pytest.raises(Stop):
+        script.main([str(run_dir.path), "--episodes", "2"])
+    assert seen["ik_max_step"] == 0.4
