@@ -51,6 +51,7 @@ from app.work import (
     zero_policy,
 )
 from herd_core.control import DEFAULT_IK_MAX_STEP
+from herd_core.runs import config_ik_max_step
 
 _GROUP_COLORS = ("#1971c2", "#e8590c", "#2f9e44", "#9c36b5", "#f08c00", "#0c8599", "#c2255c",
                  "#5c940d", "#495057", "#364fc7")
@@ -324,7 +325,7 @@ class Explorer:
                           for k, g in enumerate(self.space.groups))),
                 title="α per group over phases", aspect=1.4, order=self._run_plot_order)
         # replay, estimates and training on the run's robots use the arm controller it ran with
-        self._set_ik_max_step(float(run.config.get("ik_max_step", DEFAULT_IK_MAX_STEP)))
+        self._set_ik_max_step(config_ik_max_step(run.config))
         with self._writing_sliders():
             self.ik_number.value = self._ik_max_step
         self._show_run(run)

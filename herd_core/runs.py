@@ -247,12 +247,8 @@ class RunDir:
 
     def ik_max_step(self) -> float:
         """The robot arm controller's step limit this run simulates with
-        (``TransferConfig.ik_max_step``; runs made before that setting have the default).
-        Whatever replays a run's robots must use it: the limit is part of the robot's
-        dynamics once the confinement opens."""
-        from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
-
-        return check_ik_max_step(self.config().get("ik_max_step", DEFAULT_IK_MAX_STEP))
+        (:func:`config_ik_max_step`)."""
+        return config_ik_max_step(self.config())
 
     def check_matches(self, expected: Mapping[str, Any], keys: tuple[str, ...]) -> None:
         """Raise ValueError naming every ``keys`` entry where this run differs from ``expected``."""
@@ -539,6 +535,15 @@ def fork_changes_text(fork: Mapping[str, Any]) -> str:
     """"eval_deterministic True → False, q 0.667 → 0.5": what a fork.json changed."""
     changes = ", ".join(f"{k} {old} → {new}" for k, (old, new) in fork.get("changed", {}).items())
     return changes or "no settings changed"
+
+
+def config_ik_max_step(config: Mapping[str, Any]) -> float:
+    """A run config's robot arm step limit (``TransferConfig.ik_max_step``; runs made before
+    that setting have the default). Whatever replays a run's robots must use it: the limit is
+    part of the robot's dynamics once the confinement opens."""
+    from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
+
+    return check_ik_max_step(config.get("ik_max_step", DEFAULT_IK_MAX_STEP))
 
 
 def run_folder_argument(text: str) -> RunDir:
