@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         policy = load_policy(path)
     except (OSError, ValueError) as e:
-        p.error(f"{path}: {e}")
+        p.error(str(e))   # load_policy names the file
     for line in report(args.task, args.robot, policy, alphas, args.ik_max_step,
                        args.episodes, args.steps, args.seed):
         print(line, flush=True)
