@@ -176,6 +176,7 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
 
 
 def _transfer_run(args: argparse.Namespace) -> int:
@@ -197,6 +198,12 @@ def _transfer_run(args: argparse.Namespace) -> int:
         result = run(cfg, args.out, resume=args.resume, progress=progress)
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         raise CLIError(str(e)) from None
+    except KeyboardInterrupt:
+        # Every complete iteration is already on disk (atomic writes), so Ctrl-C is a pause.
+        progress.close()
+        print(f"\ninterrupted; {args.out} keeps every complete iteration. Resume with: "
+              f"herd transfer --out {args.out} --resume", file=sys.stderr)
+        return 130
     finally:
         progress.close()
     print(json.dumps({"status": result.status, "run": str(result.run_dir),

@@ -145,6 +145,14 @@ class HerdEnv(gym.Env):
         if self.controller is not None:
             self.controller.max_step = self._ik_max_step
 
+    @property
+    def robot_arm_actuators(self) -> np.ndarray:
+        """Actuator ids of the robot arm joints' servos, in the controller's joint order
+        (``controller.arm_joint_ids``); none for the ADROIT hand alone."""
+        if self.controller is None:
+            return np.zeros(0, dtype=int)
+        return self._robot_act.copy()
+
     # -- the robot -------------------------------------------------------------------------------
     @property
     def alpha(self) -> np.ndarray:

@@ -477,6 +477,36 @@ def test_cli_errors_before_simulating(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_cli_transfer_ctrl_c_is_a_pause(tmp_path, dapg_expert, capsys, monkeypatch):
+    """Ctrl-C during a transfer: a one-line note with the command that resumes it, exit 130,
+    and the iterations done so far kept."""
+    import herd_core.cli as cli
+
+    out = tmp_path / "run"
+    calls = []
+
+    def interrupt_on_second_record(self, record):
+        calls.append(record["train_iters"])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli._Progress, "__call__", interrupt_on_second_record)
+    args = ["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
+            "--expert", str(dapg_expert), "--out", str(out), "--workers", "0",
+            "--horizon", "10", "--batch-episodes", "2", "--eval-episodes", "1", "--no-progress"]
+    assert cli_main(args + ["--max-iters", "5"]) == 130
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.strip().splitlines()[-1] == (
+        f"interrupted; {out} keeps every complete iteration. Resume with: "
+        f"herd transfer --out {out} --resume")
+    kept = len(RunDir(out).metrics())
+    assert kept >= 1
+    monkeypatch.undo()
+    assert cli_main(["transfer", "--out", str(out), "--resume", "--workers", "0",
+                     "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["train_iters"] == 5
+
 def test_cli_transfer_resume_and_eval(tmp_path, dapg_expert, capsys):
     out = tmp_path / "run"
     args = ["transfer", "--task", "door", "--robot", "sawyer", "--method", "revolver",
@@ -1269,3 +1299,102 @@ def test_reference_scripts_replay_a_run_with_its_own_arm_step_limit(tmp_path, mo
     with pytest.raises(Stop):
         script.main([str(run_dir.path), "--episodes", "2"])
     assert seen["ik_max_step"] == 0.4
+
+
+def test_door_timeline_sorts_failures_by_the_furthest_stage_they_reached():
+    script = _reference_runs_script("door_timeline")
+    firsts = np.array([[0, 5, 10, 20],      # a success
+                       [3, -1, -1, -1],     # reached the handle only
+                       [-1, 4, -1, -1],     # turned it from further than 5 cm
+                       [2, 6, 30, 190],     # opened too late to count
+                       [-1, -1, -1, -1]])
+    success = np.array([True, False, False, False, False])
+    lines = script.summary(firsts, success, 400)
+    assert lines[0] == "successes within 200 steps: 1 of 5"
+    assert re.fullmatch(r"palm within 5 cm of the handle +3 +3 +0 / 2", lines[2])
+    assert re.fullmatch(r"door open \(≥ 1\.35 rad\) +2 +2 +20 / 190", lines[5])
+    assert lines[6] == ("failures by the furthest stage reached within 400 steps: none 1, "
+                        "near the handle 1, handle turned 1, door open, too late for 26 success "
+                        "steps by 200 1")
+
+
+def test_door_timeline_plays_a_run_past_the_horizon_and_writes_nothing(tmp_path, capsys):
+    script = _reference_runs_script("door_timeline")
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D, "ik_max_step": 0.4})
+    run_dir.write_phase(1, {"phase": 1, "status": "training", "alpha_start": [0.0] * D,
+                            "target": [0.25] * D})
+    run_dir.save_checkpoint(3, {"train_iters": 3, "metrics_bytes": 0},
+                            GaussianMLPPolicy.random(OBS, ACT, seed=0, init_log_std=-1.0),
+                            {"w": np.zeros(1)})
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*"))
+    assert script.main([str(run_dir.path), "--episodes", "2", "--steps", "210",
+                        "--expert", "none", "--stochastic"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "on phase 1's robot (‖α‖/‖1‖ 0.250), 2 scenes (seeds 777–778), sampled actions, " \
+           "210 steps" in lines[0]
+    assert lines[1].strip() == "successes within 200 steps: 0 of 2"
+    assert [line.strip().split("  ")[0] for line in lines[3:7]] == list(script.STAGES)
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
+    for bad, message in ((["--steps", "199"], "--steps must be at least the task's horizon"),
+                         (["--episodes", "0"], "--episodes >= 1"),
+                         (["--phase", "1"], "phase 1 of"),
+                         (["--alpha", "1.5"], "alpha must be"),
+                         (["--expert", str(tmp_path / "missing.pickle")], "not found")):
+        with pytest.raises(SystemExit):
+            script.main([str(run_dir.path), *bad])
+        assert message in capsys.readouterr().err
+
+
+def test_door_timeline_counts_the_successes_that_evaluate_counts(tmp_path, capsys, shared_data):
+    """The DAPG expert on F(0): every stage within the horizon, and the same successes as
+    herd eval's evaluate() on the same seeds."""
+    from herd_core.dapg_pickle import load_dapg_policy
+    from herd_core.evaluation import evaluate
+
+    script = _reference_runs_script("door_timeline")
+    expert_path = shared_data / "hand_dapg" / "dapg" / "policies" / "door-v0.pickle"
+    expert = load_dapg_policy(expert_path)
+    run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
+                                             "seed": 0, "alpha_dim": D})
+    run_dir.write_phase(1, {"phase": 1, "status": "training", "alpha_start": [0.0] * D,
+                            "target": [0.0] * D})
+    run_dir.save_checkpoint(3, {"train_iters": 3, "metrics_bytes": 0}, expert, {"w": np.zeros(1)})
+    assert script.main([str(run_dir.path), "--episodes", "2", "--steps", "200",
+                        "--expert", str(expert_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    result = evaluate(expert, "door", "sawyer", np.zeros(D), episodes=2, seed=777)
+    assert int(result.successes.sum()) == 2
+    assert lines[1].strip() == "successes within 200 steps: 2 of 2"
+    for line in lines[3:7]:
+        assert re.search(r" 2 +2 +\d+ / –$", line), line
+    assert re.fullmatch(r"  robot arm servos at their torque limit, share of the \d+ steps before "
+                        r"the door opens: j0 \d+%, j1 \d+%, j2 \d+%, j3 \d+%, j4 \d+%, "
+                        r"j5 \d+%, j6 \d+%", lines[7])
+    # the expert beside it, on F(0) too: the same episodes
+    assert lines[8] == "the DAPG expert on F(0), the same scenes, mean actions:"
+    assert [line.strip() for line in lines[9:15]] == [line.strip() for line in lines[1:7]]
+
+
+def test_joint_speed_times_a_turn_and_finds_the_source_robot_arm_confined(capsys):
+    script = _reference_runs_script("joint_speed")
+    assert script.steps_to_turn(np.full(10, 2.0), 0.1, 0.01) == 5
+    assert script.steps_to_turn(np.full(10, 2.0), 1.0, 0.01) == -1
+    assert script.main(["--alpha", "0", "--alpha", "1", "--lead", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("door → sawyer at ‖α‖/‖1‖ 0.000: each arm joint alone")
+    # at α = 0 the virtual confinement holds every robot joint: no speed at all
+    assert all(re.fullmatch(r" +lead 1 rad: 0\.00 / 0\.00 / 0\.00 rad/s, > 100 steps", line)
+               for line in lines[2:16:2])
+    assert lines[15].startswith("door → sawyer at ‖α‖/‖1‖ 1.000")
+    assert "robot0_right_j6: armature 0.714 kg·m², torque limit 9.0 N·m" in lines[-2]
+    # robosuite's wrist: a 2 rad roll takes more than half the expert's whole door episode
+    m = re.fullmatch(r" +lead 1 rad: [.\d]+ / [.\d]+ / [.\d]+ rad/s, (\d+) steps", lines[-1])
+    assert m and 40 < int(m[1]) < 100
+    for bad, message in ((["--lead", "0"], "--lead values must lie in (0, 10]"),
+                         (["--lead", "x"], "comma-separated numbers"),
+                         (["--angle", "-1"], "--angle must lie in"),
+                         (["--alpha", "2"], "alpha must be")):
+        with pytest.raises(SystemExit):
+            script.main(bad)
+        assert message in capsys.readouterr().err
