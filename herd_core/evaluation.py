@@ -78,19 +78,23 @@ class EvalResult:
 
 def run_episode(env: HerdEnv, policy, seed: int, *, deterministic: bool = True,
                 rng: np.random.Generator | None = None,
-                on_step: Callable[[HerdEnv], None] | None = None) -> tuple[int, float]:
-    """One episode; returns (steps with success, sparse return). ``on_step(env)`` runs after
-    every env step, for callers that watch the state (reference_runs/mean_vs_sampled.py)."""
+                on_step: Callable[[HerdEnv], None] | None = None,
+                steps: int = HORIZON) -> tuple[int, float]:
+    """One episode; returns (steps with success, sparse return), both counted within the
+    task's horizon. ``on_step(env)`` runs after every env step, for callers that watch the
+    state (reference_runs/mean_vs_sampled.py); ``steps`` > HORIZON plays on past the time
+    limit for such a caller (reference_runs/door_timeline.py), the count unchanged."""
     obs, _ = env.reset(seed=seed)
     hits, ret = 0, 0.0
-    for _ in range(HORIZON):
+    for k in range(max(steps, HORIZON)):
         action = policy.act(obs, deterministic=deterministic, rng=rng)
         obs, _, _, truncated, info = env.step(action)
-        hits += info["success"]
-        ret += info["sparse_reward"]
+        if k < HORIZON:
+            hits += info["success"]
+            ret += info["sparse_reward"]
         if on_step is not None:
             on_step(env)
-        if truncated:
+        if truncated and steps <= HORIZON:
             break
     return hits, ret
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from herd_core.cli import CLIError, parse_alpha
 from herd_core.env import HerdEnv, make_env
+from herd_core.evaluation import run_episode
 from herd_core.evolution import alpha_progress
 from herd_core.mujoco_warnings import route_mujoco_warnings
 from herd_core.runs import phase_robot, run_folder_argument
@@ -54,10 +55,10 @@ def timeline(env: HerdEnv, policy, seed: int, steps: int, rng: np.random.Generat
     acts = env.robot_arm_actuators
     limit = 0.99 * env.model.actuator_forcerange[acts, 1]
     first = np.full(len(STAGES), -1)
-    hits = 0
-    obs, _ = env.reset(seed=seed)
-    for k in range(steps):
-        obs, _, _, _, info = env.step(policy.act(obs, deterministic=rng is None, rng=rng))
+    k = 0
+
+    def watch(env: HerdEnv) -> None:
+        nonlocal k
         d = env.data
         gap = float(np.linalg.norm(d.site_xpos[t.grasp_site] - d.site_xpos[t.handle_site]))
         hinge = float(d.qpos[t.hinge_adr])
@@ -66,10 +67,12 @@ def timeline(env: HerdEnv, policy, seed: int, steps: int, rng: np.random.Generat
         for j, now in enumerate(reached):
             if now and first[j] < 0:
                 first[j] = k
-        if k < HORIZON:
-            hits += bool(info["success"])
-            if saturated is not None and first[-1] < 0:
-                saturated.append(np.abs(d.actuator_force[acts]) >= limit)
+        if saturated is not None and k < HORIZON and first[-1] < 0:
+            saturated.append(np.abs(d.actuator_force[acts]) >= limit)
+        k += 1
+
+    hits, _ = run_episode(env, policy, seed, deterministic=rng is None, rng=rng,
+                          on_step=watch, steps=steps)
     return first, hits
 
 
