@@ -174,8 +174,10 @@ def test_alpha_one_arm_reaches_and_gripper_closes(robot):
     sign = np.array([sv.close_sign for sv in servos])
     width = np.array([sv.range[1] - sv.range[0] for sv in servos])
 
-    env.reset(seed=0)      # arm back home, clear of the door
+    env.reset(seed=0)
     a[:] = 0.0
+    a[0] = -1.0    # ARTz pulled back: a zero command rests 0.25 m toward the door, where the
+    #                Jaco's pinky meets the handle of scene 0 from the base herd now gives it
     a[env._grasp_idx] = -1.0
     for _ in range(60):
         env.step(a)

@@ -14,7 +14,9 @@ recomputes and prints them, and by tests/test_targets.py):
 3. No contact involving a robot geom at rest, over the task's randomised scene states (door frame
    positions, object positions, board heights), hand-robot pairs excluded as in the assembly.
 4. Reach at alpha = 1: the hand's forearm and wrist shrink away and the gripper sits on the flange,
-   so the flange must carry robosuite's grip site (``eef``) to the task's workspace. Workspace
+   so the flange must carry robosuite's grip site (``eef``) to the task's workspace, from where
+   the base stands at alpha = 1 (:func:`target_base_pose`: ``arm_length`` brings it forward by
+   the forearm's length as the forearm shrinks, 0.396 m, so that the wrist stays put at home). Workspace
    points come from the gym env sources (``gymnasium_robotics/envs/adroit_hand/*.py``,
    ``reset_model`` ranges and the success angle) and the scene XMLs; see
    :func:`workspace_targets`. Points in the air are solved with the gripper along the forearm's
@@ -22,10 +24,24 @@ recomputes and prints them, and by tests/test_targets.py):
    lying on the table with the gripper pitched down by 0.75 rad (the ADROIT arm's own ARRx limit),
    since a horizontal gripper would put its lower finger through the table. Every target must be
    reached by IK seeded at home with residual <= 1 mm (and 1 mrad).
-5. The base stands outside the table's footprint and faces the workspace (yaw within 60 deg of
-   the direction to the centre of the home and target flange positions), at robosuite's height
-   relative to the table top (BASE_HEIGHT, 0.112 m above it) unless no base there meets 1-4; then
-   the search also tries FALLBACK_HEIGHTS. The specs carry no pedestal.
+5. The base stands outside the table's footprint at alpha = 0 and at alpha = 1 and faces the
+   workspace (yaw within 60 deg of the direction to the centre of the home and target flange
+   positions), at robosuite's height relative to the table top (BASE_HEIGHT, 0.112 m above it)
+   unless no base there meets 1-6; then the search also tries FALLBACK_HEIGHTS. The specs carry
+   no pedestal.
+6. The door opens past its success angle without meeting the robot: with the base where it
+   stands at alpha = 1 and the arm at home, the door swings from 0 to DOOR_SWING rad in every
+   randomised door scene state without touching a robot geom short of the wrist (``door_swing``;
+   the wrist, the links the arm's last two joints move, holds the hand and goes where it goes:
+   at home the hand rests where the door's handle passes in the nearest, lowest frames). The door opens toward the
+   robot; the first placement (base at y = -0.7, so at y = -0.304 at alpha = 1) had the Sawyer's
+   shoulder in its way at 0.57-0.82 rad, from arm_length ~0.5 on (reference_runs/door_sweep.py).
+
+Criteria 4-6 at alpha = 1 were added after the first search. door/sawyer, door/jaco and
+hammer/jaco were searched again with them; hammer/sawyer and relocate/sawyer meet them where they
+stood. relocate/jaco meets them nowhere on the grid (the best base, at a fallback height, reaches
+7 of its 14 targets from where it stands at alpha = 1), so it keeps the first search's base,
+which stands on the table's footprint at alpha = 1 and misses 2 targets from there.
 
 The search (:func:`search_placement`) is a coarse grid over base position and yaw, a damped least
 squares IK for the home posture per candidate (several seeds, null-space pull toward robosuite's
@@ -96,43 +112,67 @@ MOUNT_FRAME: dict[str, tuple[Vec3, Quat]] = {
 # (search_placement, mujoco 4.0.1, gymnasium-robotics 1.4.2, robosuite 1.5.2), whose printout also
 # gives residuals, margins and clearances. relocate/jaco is the only one off BASE_HEIGHT: no base
 # at 0.112 m reaches the whole relocate workspace with 0.3 rad home margin (Jaco is the smaller arm).
+# door/sawyer, door/jaco and hammer/jaco come from the search with criteria 4-6 at alpha = 1
+# (see the module docstring): on the door the Sawyer stands beside the hinge side, facing -x,
+# so that the door swings open between it and the workspace instead of into its shoulder.
 BASE_POSE: dict[tuple[str, str], tuple[Vec3, float]] = {
-    ('door', 'sawyer'): ((-0.2, -0.7, 0.112), 1.5707963267948966),
+    ('door', 'sawyer'): ((0.8, -0.8, 0.112), 3.141592653589793),
     ('hammer', 'sawyer'): ((0.6, -0.7, 0.112), 3.141592653589793),
     ('relocate', 'sawyer'): ((-0.5, -0.5, 0.112), 1.5707963267948966),
-    ('door', 'jaco'): ((0.3, -0.7, 0.112), 2.356194490192345),
-    ('hammer', 'jaco'): ((0.4, -0.7, 0.112), 2.0943951023931953),
+    ('door', 'jaco'): ((0.3, -1.1, 0.112), 2.6179938779914944),
+    ('hammer', 'jaco'): ((0.4, -0.9, 0.112), 1.3089969389957472),
     ('relocate', 'jaco'): ((0.0, -0.5, 0.0), 1.832595714594046),
 }
 
+# Where the first search stood the bases that criteria 4-6 at alpha = 1 have moved since: the
+# robots of runs made before herd recorded its placement (the run folder's placement.json).
+FIRST_BASE_POSE: dict[tuple[str, str], tuple[Vec3, float]] = {
+    ('door', 'sawyer'): ((-0.2, -0.7, 0.112), 1.5707963267948966),
+    ('door', 'jaco'): ((0.3, -0.7, 0.112), 2.356194490192345),
+    ('hammer', 'jaco'): ((0.4, -0.7, 0.112), 2.0943951023931953),
+}
+
+
+def base_pose_record(task: str, robot: str, base_pose: tuple[Vec, float] | None = None
+                     ) -> dict[str, list[float] | float] | None:
+    """``{"base": [x, y, z], "yaw": yaw}``: where herd stands ``robot``'s base for ``task``
+    (``base_pose`` instead, given), as a run folder records it; None for the ADROIT hand alone."""
+    from herd_core.tasks import make_task
+
+    if robot == "adroit":   # build.SOURCE_ROBOT (build imports this module)
+        return None
+    pos, yaw = base_pose or BASE_POSE[(make_task(task).scene_key, robot)]
+    return {"base": [float(v) for v in pos], "yaw": float(yaw)}
+
+
 # Home arm posture (robot0_ joints in ArmInfo.joint_names order), polished in the combined scene.
 HOME_QPOS: dict[tuple[str, str], tuple[float, ...]] = {
-    # home margin 1.10 rad, reach 18 targets, reach margin 1.39 rad, rest clearance >= 20 cm
+    # home margin 1.61 rad, reach 18 targets, reach margin 1.24 rad, rest clearance >= 20 cm
     ('door', 'sawyer'): (
-        -1.678054310149993, -0.006749344580156409, -0.36737722043693033, 1.9450809194883156,
-        -1.8146296189444762, -1.8698042937255337, -0.25141199892617766,
+        0.05560842897996999, 0.2023746568735862, -0.9122065786138321, 0.33089323956787514,
+        -0.6638817622752502, 1.3623170858967124, 2.148222594694329,
     ),
-    # home margin 1.64 rad, reach 5 targets, reach margin 1.73 rad, rest clearance >= 20 cm
+    # home margin 1.64 rad, reach 5 targets, reach margin 1.71 rad, rest clearance >= 20 cm
     ('hammer', 'sawyer'): (
         0.392472654928825, -0.11388702178010884, -0.5852217481736636, 1.0679768066252369,
         -0.9560264334096379, 1.336849456834139, 2.5050747368839503,
     ),
-    # home margin 0.95 rad, reach 14 targets, reach margin 1.04 rad, rest clearance 11.2 cm
+    # home margin 0.95 rad, reach 14 targets, reach margin 0.71 rad, rest clearance 11.2 cm
     ('relocate', 'sawyer'): (
         -1.9917441252571095, -0.2875021924767183, -0.22058825441872545, 1.1928051476143369,
         -1.8502914822584837, -2.0218523417711274, 0.7284242720918308,
     ),
-    # home margin 0.52 rad, reach 18 targets, reach margin 0.24 rad, rest clearance >= 20 cm
+    # home margin 0.59 rad, reach 18 targets, reach margin 0.34 rad, rest clearance >= 20 cm
     ('door', 'jaco'): (
-        1.8007394957512315, 4.457755389444672, 0.30035703769487027, 1.0393847365302913,
-        -1.9878137439245311, 1.9446454905034491, 1.4583460849785657,
+        -2.9512140585477677, 4.4122001910597435, 0.12233362185313314, 1.3650195917137735,
+        -0.8254770129574228, 1.7211711065690185, 1.5636788742829824,
     ),
-    # home margin 0.67 rad, reach 5 targets, reach margin 0.64 rad, rest clearance >= 20 cm
+    # home margin 0.81 rad, reach 5 targets, reach margin 0.74 rad, rest clearance >= 20 cm
     ('hammer', 'jaco'): (
-        1.6557980686990377, 4.42958351613893, 0.2857434135651537, 1.3362718285250634,
-        -1.9539830147406314, 1.8045370218972996, 1.7273617161493424,
+        1.1939790855745451, 4.490778609398043, 0.5190318329916168, 1.3293737252373785,
+        -1.5663726988397095, 2.07518691639657, 1.5811548252753678,
     ),
-    # home margin 0.33 rad, reach 14 targets, reach margin 0.01 rad, rest clearance 1.5 cm
+    # home margin 0.33 rad, reach 14 targets, reach margin 0.00 rad, rest clearance 1.5 cm
     ('relocate', 'jaco'): (
         -0.5737833543546841, 4.735892423485154, 1.3129759797539116, 0.8531909501795105,
         2.9356017832375363, 1.474176406429519, 2.964906545312492,
@@ -369,6 +409,22 @@ def _v3(a: Iterable[float]) -> Vec3:
 
 # adroit_door.py: the episode counts as solved when door_hinge >= 1.35 rad.
 DOOR_OPEN = 1.35
+DOOR_SWING = 1.6        # rad: how far criterion 6 swings the door (a little past square, pi/2)
+DOOR_SWING_STEP = 0.01  # rad between the hinge angles it checks
+
+
+def target_base_shift(task: str) -> np.ndarray:
+    """How far ``arm_length`` moves the base by alpha = 1: the wrist's offset on gym's forearm,
+    in world (herd_core.assembly.parameters), 0.396 m along +y in all three tasks."""
+    gym = mujoco.MjModel.from_xml_path(str(gym_scene_path(task)))
+    return _mat(gym_forearm_pose(task)[1]) @ gym.body("wrist").pos
+
+
+def target_base_pose(task: str, base_pose: tuple[Vec, float],
+                     shift: np.ndarray | None = None) -> tuple[Vec3, float]:
+    """Where the base stands at alpha = 1 (``shift``: :func:`target_base_shift`, if known)."""
+    shift = target_base_shift(task) if shift is None else shift
+    return _v3(np.asarray(base_pose[0], float) + shift), float(base_pose[1])
 
 
 def workspace_targets(task: str) -> tuple[WorkspaceTarget, ...]:
@@ -455,7 +511,9 @@ class PlacementReport:
     rest_contacts: int  # robot-scene contacts, summed over all randomised scene states
     rest_self_contacts: tuple[str, ...]  # robot-robot contact pairs at rest ("geom1/geom2")
     rest_clearance: float  # smallest robot-geom / scene-geom distance at rest (m, <= CLEARANCE_CAP)
-    reach: tuple[ReachResult, ...]
+    reach: tuple[ReachResult, ...]  # from the base at alpha = 1 (target_base_pose)
+    target_base_outside_table: bool  # criterion 5 at alpha = 1
+    door_swing: float  # criterion 6: first hinge angle touching the robot (inf: clear; non-door)
 
     @property
     def home_margin(self) -> float:
@@ -474,10 +532,16 @@ class PlacementReport:
         return sum(r.robot_contacts > 0 for r in self.reach)
 
     @property
+    def swing_clear(self) -> bool:
+        return self.door_swing > DOOR_SWING
+
+    @property
     def feasible(self) -> bool:
-        """The module's criteria: exact home, margin, no rest contact, everything reached."""
+        """The module's criteria: exact home, margin, no rest contact, everything reached, the
+        base off the table at alpha = 1 and the door's swing clear."""
         return (self.home_pos_err <= 1e-9 and self.home_rot_err <= 1e-9
-                and self.home_margin >= MIN_MARGIN and self.rest_contacts == 0 and self.reach_ok)
+                and self.home_margin >= MIN_MARGIN and self.rest_contacts == 0 and self.reach_ok
+                and self.target_base_outside_table and self.swing_clear)
 
     @property
     def score(self) -> float:
@@ -493,7 +557,9 @@ class PlacementReport:
             f"{_cm(self.rest_clearance)} | reach "
             f"{sum(r.pos_err <= REACH_TOL and r.rot_err <= REACH_TOL for r in self.reach)}"
             f"/{len(self.reach)} (worst {worst.pos_err if worst else 0:.1e} m), margin "
-            f"{self.reach_margin:.2f} rad, postures touching fixed scene {self.reach_contacts}"
+            f"{self.reach_margin:.2f} rad, postures touching fixed scene {self.reach_contacts} | "
+            f"alpha=1 base {'off' if self.target_base_outside_table else 'ON'} the table, door "
+            + ("swings clear" if self.swing_clear else f"meets the robot at {self.door_swing:.2f} rad")
         )
 
 
@@ -645,6 +711,8 @@ def evaluate_placement(
         self_contacts |= _self_contacts(model, d, robot_geoms)
         clearance = min(clearance, _clearance(model, d, info))
 
+    target_base = target_base_pose(task, base_pose)
+    set_base_pose(model, info, target_base)
     grip = grip_site_in_flange(robot)
     reach: list[ReachResult] = []
     for t in targets:
@@ -660,6 +728,14 @@ def evaluate_placement(
         mujoco.mj_forward(model, d)
         reach.append(ReachResult(t.label, t.approach, pe, re, float(info.joint_margin(q).min()),
                                  _static_contacts(model, d, robot_geoms), tuple(map(float, q))))
+    swing = math.inf
+    if task == "door":
+        arm_geoms = robot_geoms - _wrist_geoms(model, info)
+        # the randomised frame positions only: the XML's own (the () state) lies outside them
+        for state in [s for s in _scene_states(targets) if s]:
+            _apply_state(model, defaults, state)
+            swing = min(swing, _door_swing(model, d, qadr, q_home, arm_geoms))
+    set_base_pose(model, info, base_pose)
     _apply_state(model, defaults, ())
     return PlacementReport(
         task=task, robot=robot,
@@ -670,7 +746,40 @@ def evaluate_placement(
         rest_contacts=rest_contacts, rest_self_contacts=tuple(sorted(self_contacts)),
         rest_clearance=float(clearance),
         reach=tuple(reach),
+        target_base_outside_table=not inside_table_footprint(target_base[0]),
+        door_swing=swing,
     )
+
+
+def _wrist_geoms(model: mujoco.MjModel, info: ArmInfo) -> set[int]:
+    """Geoms of the bodies that the arm's last two joints move (the wrist, which carries the hand)."""
+    root = int(model.jnt_bodyid[model.joint(info.joint_names[-2]).id])
+    bodies = {root}
+    for b in range(root + 1, model.nbody):   # MuJoCo numbers a subtree after its root
+        if int(model.body_parentid[b]) in bodies:
+            bodies.add(b)
+    return {g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in bodies}
+
+
+def _door_swing(model: mujoco.MjModel, d: mujoco.MjData, qadr: np.ndarray, q_home: np.ndarray,
+                robot_geoms: set[int]) -> float:
+    """The first hinge angle (0 to DOOR_SWING) at which the door or its handle touches a robot
+    geom, the arm at ``q_home``; inf if none."""
+    hinge = model.joint("door_hinge").qposadr[0]
+    door = {model.body("door").id, model.body("latch").id}
+    robot = np.zeros(model.ngeom, dtype=bool)
+    robot[list(robot_geoms)] = True
+    for angle in np.arange(0.0, DOOR_SWING + DOOR_SWING_STEP / 2, DOOR_SWING_STEP):
+        d.qpos[:] = model.qpos0
+        d.qpos[qadr] = q_home
+        d.qpos[hinge] = angle
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_collision(model, d)
+        geoms = d.contact.geom[:d.ncon]
+        on_door = np.isin(model.geom_bodyid[geoms], list(door))
+        if (on_door & robot[geoms[:, ::-1]]).any():
+            return float(angle)
+    return math.inf
 
 
 # --------------------------------------------------------------------------------------------
@@ -751,7 +860,7 @@ def _flange_targets(task: str, robot: str) -> list[tuple[np.ndarray, np.ndarray]
     return out
 
 
-def _inside_table(pos: Vec) -> bool:
+def inside_table_footprint(pos: Vec) -> bool:
     # The ADROIT table top is the box |x|, |y| <= 0.45, z in [-0.05, 0] (adroit_*.xml "table"):
     # keep the base out of its footprint, with 5 cm to spare, at any height (the table is the
     # workspace; a base on or over it would stand in the way).
@@ -793,20 +902,23 @@ def search_placement(
     e_pos, e_quat = flange_pose_for_forearm(robot, fpos, fquat)
     flange_targets = _flange_targets(task, robot)
     centre = np.mean([e_pos] + [p for p, _ in flange_targets], axis=0)
+    shift = target_base_shift(task)
     cache: HomeCache = {} if home_cache is None else home_cache
     tol = math.radians(facing_tol_deg)
 
     def rank(bases: Iterable[tuple[Vec3, float]]) -> list[_Candidate]:
         out = []
         for base in bases:
-            if _inside_table(base[0]) or not _faces(base, centre, tol):
+            if (inside_table_footprint(base[0]) or not _faces(base, centre, tol)
+                    or inside_table_footprint(target_base_pose(task, base, shift)[0])):
                 continue
             if base not in cache:
                 cache[base] = _home_ik(arm_m, info, base, e_pos, e_quat)
             q_home, margin = cache[base]
             if margin == -math.inf:
                 continue
-            ok, reach_margin = _reach_ik(arm_m, info, base, q_home, flange_targets)
+            ok, reach_margin = _reach_ik(arm_m, info, target_base_pose(task, base, shift),
+                                         q_home, flange_targets)
             out.append(_Candidate(base, q_home, margin, reach_margin, ok))
         return sorted(out, key=lambda c: c.key)
 
@@ -832,8 +944,9 @@ def search_placement(
     for c in ranked[:n_check]:
         q = polish_home(model, info, task, c.base, c.q_home)
         rep = evaluate_placement(task, robot, c.base, q, model=model, info=info)
-        key = (rep.rest_contacts == 0 and rep.reach_ok, rep.home_margin >= MIN_MARGIN, rep.score,
-               rep.home_margin, rep.rest_clearance)
+        key = (rep.rest_contacts == 0 and rep.reach_ok and rep.target_base_outside_table
+               and rep.swing_clear, rep.home_margin >= MIN_MARGIN, rep.score, rep.home_margin,
+               rep.rest_clearance)
         if verbose:
             print("  candidate", rep.summary(), flush=True)
         if best is None or key > best[0]:
