@@ -30,6 +30,8 @@ class RunView:
     # (phase files are replaced atomically, so a rewrite has a new inode)
     phase_stamps: tuple[tuple[str, int, int, int], ...] = ()
     fork: dict[str, Any] | None = None    # fork.json: the run this one branched from
+    # RunDir.placement_moved(): (where its base stood, where this herd's stands) when they differ
+    placement_moved: tuple[dict[str, Any], dict[str, Any]] | None = None
 
     # -- phases --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -127,6 +129,13 @@ class RunView:
             f = self.fork
             text += (f"; forked from `{Path(str(f.get('parent'))).name}` in phase {f.get('phase')}"
                      f" ({fork_changes_text(f)})")
+        if self.placement_moved is not None:
+            from herd_core.runs import placement_text
+
+            was, now = self.placement_moved
+            text += (f"; **made on other robots**: its base stood at {placement_text(was)}, "
+                     f"this herd's at {placement_text(now)}, so what it plays here is not "
+                     "what it trained on")
         return text
 
     def _count(self, rate: float) -> str:
@@ -175,10 +184,12 @@ def load_run(path: str | Path, previous: RunView | None = None) -> RunView:
         stamp = (file.name, st.st_ino, st.st_mtime_ns, st.st_size)
         phases.append(known[stamp] if stamp in known else read_json(file))
         stamps.append(stamp)
-    return RunView(path=run.path, config=run.config(), phases=tuple(phases),
+    config = run.config()
+    return RunView(path=run.path, config=config, phases=tuple(phases),
                    metrics=metrics, metrics_end=end, metrics_tail=tail, phase_stamps=tuple(stamps),
                    result=read_json(result_path) if result_path.is_file() else None,
-                   fork=run.fork_info())
+                   fork=run.fork_info(),
+                   placement_moved=run.placement_moved() if "alpha_dim" in config else None)
 
 
 _TAIL_BYTES = 256   # part of the last record, its wall time included: differs after a resume

@@ -382,6 +382,9 @@ def _run_subject(args: argparse.Namespace, alpha_text: str | None
     cfg = run.config()
     if "alpha_dim" not in cfg:
         raise CLIError(f"{run.path} is not a transfer run (no evolution α)")
+    moved = run.placement_change()
+    if moved:
+        print(f"warning: {moved}; this evaluates its policy on this herd's robots", file=sys.stderr)
     task, robot = str(cfg.get("task")), str(cfg.get("robot"))
     for key, value in (("task", task), ("robot", robot)):
         if getattr(args, key) not in (None, value):
@@ -556,6 +559,13 @@ def format_status(st, phases: int = 0) -> str:
         lines.append(f"  forked from {f.get('parent')} at step {f.get('step'):,} (phase "
                      f"{f.get('phase')}, {f.get('train_iters') or 0:,} iterations): "
                      f"{fork_changes_text(f)}")
+    if st.placement_moved:
+        from herd_core.runs import placement_text
+
+        was, now = st.placement_moved
+        lines.append(f"  robots: made with the base at {placement_text(was)}; this herd stands it "
+                     f"at {placement_text(now)}, so herd eval and the explorer show the run on "
+                     "robots it did not train on")
     if transfer and c.get("bootstrap_time_limit", True):   # absent: a run from before it
         lines.append("  value targets bootstrapped at the time limit, which let late "
                      "baselines run away (check: reference_runs/value_baseline.py RUN; a "

@@ -14,6 +14,11 @@ Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is
       checkpoint/policy-SSSSSSS.npz  policy after step SSSSSSS
       checkpoint/baseline-SSSSSSS.npz  value baseline (weights + Adam state, MLPBaseline.state_dict)
       policy.npz, result.json        the final policy and outcome, once the run is finished
+      placement.json       where the robot's base stood ({"base": [x, y, z], "yaw": rad},
+                           herd_core.assembly.placement), written once; runs made before
+                           herd wrote it stood it at placement.FIRST_BASE_POSE (or BASE_POSE
+                           where that has no entry). A run resumes only on the robots it
+                           recorded (:meth:`RunDir.placement_change`)
       fork.json                      only in a fork (``herd fork``): the run it branched from,
                                      at which step, the settings it changed and, in
                                      ``inherits``, the part of its history it reads from there
@@ -58,6 +63,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import tempfile
 import time
@@ -175,19 +181,27 @@ class RunDir:
         return self.checkpoint_dir / "state.json"
 
     @property
+    def placement_path(self) -> Path:
+        return self.path / "placement.json"
+
+    @property
     def fork_path(self) -> Path:
         return self.path / "fork.json"
 
     # lifecycle
     @classmethod
-    def create(cls, path: str | Path, config: Mapping[str, Any]) -> RunDir:
-        """A new run folder holding ``config``; refuses a folder that already holds a run."""
+    def create(cls, path: str | Path, config: Mapping[str, Any],
+               placement: Mapping[str, Any] | None = None) -> RunDir:
+        """A new run folder holding ``config`` and ``placement`` (where its robot base stands,
+        ``placement.base_pose_record``); refuses a folder that already holds a run."""
         run = cls(path)
         if run.path.exists() and any(run.path.iterdir()):
             raise FileExistsError(f"{run.path} is not empty; resume it or choose another folder")
         run.path.mkdir(parents=True, exist_ok=True)
         run.phases_dir.mkdir(exist_ok=True)
         run.checkpoint_dir.mkdir(exist_ok=True)
+        # before config.json, which makes the folder a run: no run without its placement
+        run.write_placement(placement)
         atomic_write_json(run.config_path, {"format": FORMAT, **config})
         run.metrics_path.touch()
         return run
@@ -244,6 +258,43 @@ class RunDir:
         cfg = dict(read_json(self.config_path))
         cfg.pop("format", None)
         return cfg
+
+    def write_placement(self, record: Mapping[str, Any] | None) -> None:
+        """Record where the run's robot base stands (``placement.base_pose_record``)."""
+        if record is not None:
+            atomic_write_json(self.placement_path, dict(record))
+
+    def placement(self) -> dict[str, Any] | None:
+        """Where this run's robot base stood: as recorded, or for a run made before herd
+        recorded it, the first search's (``placement.FIRST_BASE_POSE``); None for the hand alone."""
+        if self.placement_path.is_file():
+            return _placement_record(self.placement_path)
+        from herd_core.assembly.placement import FIRST_BASE_POSE, base_pose_record
+        from herd_core.tasks import make_task
+
+        cfg = self.config()
+        task, robot = str(cfg.get("task")), str(cfg.get("robot"))
+        first = FIRST_BASE_POSE.get((make_task(task).scene_key, robot))
+        return base_pose_record(task, robot, first)
+
+    def placement_moved(self) -> tuple[dict[str, Any], dict[str, Any]] | None:
+        """(where this run's robot base stood, where this herd stands it) when they differ."""
+        from herd_core.assembly.placement import base_pose_record
+
+        cfg = self.config()
+        was, now = self.placement(), base_pose_record(str(cfg.get("task")), str(cfg.get("robot")))
+        if was is None or now is None or _same_placement(was, now):
+            return None
+        return was, now
+
+    def placement_change(self) -> str | None:
+        """None when this run's robots stand where this herd builds them; else what moved."""
+        moved = self.placement_moved()
+        if moved is None:
+            return None
+        return (f"{self.path} was made with the {self.config().get('robot')} base at "
+                f"{placement_text(moved[0])}; this herd stands it at {placement_text(moved[1])} "
+                "(herd_core.assembly.placement)")
 
     def ik_max_step(self) -> float:
         """The robot arm controller's step limit this run simulates with
@@ -463,7 +514,8 @@ class RunDir:
         return read_json(self.fork_path) if self.fork_path.is_file() else None
 
     def branch(self, dest: str | Path, config: Mapping[str, Any],
-               changed: Mapping[str, tuple[Any, Any]]) -> RunDir:
+               changed: Mapping[str, tuple[Any, Any]],
+               placement: Mapping[str, Any] | None = None) -> RunDir:
         """Branch this stopped run, as its last checkpoint left it, into the new folder ``dest``
         with ``config`` (without "format") as its config.json, and record the fork there.
 
@@ -498,6 +550,7 @@ class RunDir:
             new.phases_dir.mkdir(parents=True)
             new.checkpoint_dir.mkdir()
             atomic_write_json(new.config_path, {"format": FORMAT, **config})
+            new.write_placement(placement if placement is not None else self.placement())
             shared, first_own = int(state["metrics_bytes"]), int(state["phase"])
             if self.metrics_size() < shared:
                 raise ValueError(f"{self.metrics_path} is shorter than its checkpoint says: "
@@ -529,6 +582,32 @@ class RunDir:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return RunDir(target)
+
+
+def _placement_record(path: Path) -> dict[str, Any]:
+    """A placement.json, checked: ValueError naming the file for anything but
+    {"base": [x, y, z], "yaw": rad} of finite numbers."""
+    try:
+        record = read_json(path)
+        base = [float(v) for v in record["base"]]
+        yaw = float(record["yaw"])
+        if len(base) != 3 or not all(math.isfinite(v) for v in (*base, yaw)):
+            raise ValueError
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: not a placement record ({{\"base\": [x, y, z], \"yaw\": "
+                         f"rad}}, finite numbers): {str(e) or 'a NaN, an inf or not 3 coordinates'}") from None
+    return {"base": base, "yaw": yaw}
+
+
+def placement_text(record: Mapping[str, Any]) -> str:
+    """"(0.8, -0.8, 0.112) m, yaw 180°": a placement record for people."""
+    return (f"({', '.join(f'{v:g}' for v in record['base'])}) m, "
+            f"yaw {math.degrees(float(record['yaw'])):.0f}°")
+
+
+def _same_placement(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    return bool(np.allclose(a["base"], b["base"], rtol=0, atol=1e-9)
+                and abs(float(a["yaw"]) - float(b["yaw"])) <= 1e-9)
 
 
 def fork_changes_text(fork: Mapping[str, Any]) -> str:
@@ -620,6 +699,8 @@ class RunStatus:
     metrics: list[dict[str, Any]] = field(default_factory=list, repr=False)   # every record
     trend: dict[str, Any] | None = None   # phase_trend() of the phase in progress
     fork: dict[str, Any] | None = None    # fork.json of a run branched from another
+    placement_moved: tuple[dict[str, Any], dict[str, Any]] | None = None   # RunDir's: made on
+                                                                          # other robots
 
     def to_json(self, phases: int = 0) -> dict[str, Any]:
         """The status as plain JSON, with the last ``phases`` rows of the phase table."""
@@ -787,4 +868,6 @@ def run_status(path: str | Path, recent_s: float = 3600.0) -> RunStatus:
                      phases_done=sum(p.get("status") == "done" for p in phases),
                      phase_rows=phase_table(phases), idle_s=idle,
                      recent=recent, metrics=metrics, fork=fork,
+                     placement_moved=run.placement_moved() if "alpha_dim" in run.config()
+                     else None,
                      trend=phase_trend(metrics, since_step=int(fork["step"]) if fork else 0))

@@ -103,7 +103,7 @@ from herd_core.deps import (
 )
 from herd_core.evolution import alpha_progress
 from herd_core.policy import GaussianMLPPolicy
-from herd_core.runs import RunDir, rng_from_state, rng_state
+from herd_core.runs import RunDir, placement_text, rng_from_state, rng_state
 from herd_core.sampler import HORIZON, REWARDS, Batch
 
 METHODS = ("deps", "revolver", "scratch")
@@ -592,6 +592,11 @@ def _resolved(cfg: TransferConfig) -> dict[str, Any]:
 def _check_resume(run: RunDir, cfg: TransferConfig) -> None:
     asked = _resolved(cfg)
     run.check_matches(asked, ("task", "robot", "method"))
+    moved = run.placement_change()
+    if moved:
+        raise ValueError(f"{moved}: its policy and phases belong to the robots it recorded. "
+                         "Resume it with the herd that made it, branch it onto these robots "
+                         "(herd fork, which records the move), or start a new run")
     saved = run.config()
     saved.pop("alpha_dim", None)
     diff = TransferConfig.changed_settings(saved, asked, RUNTIME_FIELDS)
@@ -642,7 +647,13 @@ def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
     config = {**saved, **{k: new_json[k] for k in changed}}
     if alpha_dim_saved is not None:
         config["alpha_dim"] = alpha_dim_saved
-    return src.branch(out, config, changed)
+    # the fork runs on this herd's robots: a parent made on others gets the move recorded
+    from herd_core.assembly.placement import base_pose_record
+
+    moved = src.placement_moved()
+    if moved is not None:
+        changed["placement"] = (placement_text(moved[0]), placement_text(moved[1]))
+    return src.branch(out, config, changed, base_pose_record(cfg.task, cfg.robot))
 
 
 def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bool = False,
@@ -684,7 +695,10 @@ def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
             raise ValueError(f"expert maps {expert.obs_dim} -> {expert.act_dim} but {cfg.task} "
                              f"needs {task.obs_dim} -> {task.act_dim}")
     if out_dir is not None and run_dir is None:
-        run_dir = RunDir.create(out_dir, {**_resolved(cfg), "alpha_dim": D})
+        from herd_core.assembly.placement import base_pose_record
+
+        run_dir = RunDir.create(out_dir, {**_resolved(cfg), "alpha_dim": D},
+                                base_pose_record(cfg.task, cfg.robot))
         stack.enter_context(run_dir.lock())
 
     if sampler_factory is None:

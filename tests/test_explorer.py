@@ -545,10 +545,11 @@ def _add_phase(path: Path, phase: int, alpha: np.ndarray, obs_dim: int,
 
 
 def _write_run(path: Path, dim: int, obs_dim: int, act_dim: int) -> None:
+    from herd_core.assembly.placement import base_pose_record
     from herd_core.runs import RunDir
 
     RunDir.create(path, {"task": "door", "robot": "sawyer", "method": "deps", "alpha_dim": dim,
-                         "eval_episodes": 10})
+                         "eval_episodes": 10}, base_pose_record("door", "sawyer"))
     alpha = np.zeros(dim)
     for phase in range(3):
         alpha = _add_phase(path, phase, alpha, obs_dim, act_dim)
@@ -598,6 +599,11 @@ def test_following_a_run_parses_only_what_changed(tmp_path: Path) -> None:
         "format": "herd-fork-v1", "parent": str(path), "step": 2, "phase": 1,
         "changed": {"eval_deterministic": [True, False]}}))
     assert ("forked from `run` in phase 1 (eval_deterministic True → False)"
+            in load_run(other).markdown())
+    assert "other robots" not in load_run(other).markdown()
+    # a run made before herd recorded where its robot stood: the first placement's robots
+    (other / "placement.json").unlink()
+    assert ("**made on other robots**: its base stood at (-0.2, -0.7, 0.112) m, yaw 90°"
             in load_run(other).markdown())
 
 

@@ -675,6 +675,7 @@ def _reference_runs_script(name: str):
     spec = importlib.util.spec_from_file_location(f"reference_runs_{name}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module   # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -1047,6 +1048,52 @@ def test_a_fork_with_a_higher_log_std_floor_lifts_the_exploration_noise_from_its
         fork(tmp_path / "p", tmp_path / "g", min_log_std=float("nan"))
 
 
+def test_a_run_records_its_placement_and_resumes_only_on_those_robots(tmp_path, npz_expert,
+                                                                      capsys):
+    from herd_core.assembly.placement import FIRST_BASE_POSE, base_pose_record
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=2)
+    run(cfg, tmp_path / "p", sampler_factory=lambda c: FakeSampler())
+    now = base_pose_record("door", "sawyer")
+    assert json.loads((tmp_path / "p" / "placement.json").read_text()) == now
+    assert RunDir(tmp_path / "p").placement_change() is None
+    # a run from before herd recorded it stood on the first search's base
+    (tmp_path / "p" / "placement.json").unlink()
+    old = RunDir(tmp_path / "p")
+    assert old.placement() == base_pose_record("door", "sawyer", FIRST_BASE_POSE[("door", "sawyer")])
+    assert ("was made with the sawyer base at (-0.2, -0.7, 0.112) m, yaw 90°; this herd stands "
+            "it at (0.8, -0.8, 0.112) m, yaw 180°") in str(old.placement_change())
+    before = (tmp_path / "p" / "metrics.jsonl").read_bytes()
+    with pytest.raises(ValueError, match="its policy and phases belong to the robots it recorded"):
+        run(cfg.replace(max_iters=3), tmp_path / "p", resume=True,
+            sampler_factory=lambda c: FakeSampler())
+    assert (tmp_path / "p" / "metrics.jsonl").read_bytes() == before
+    assert cli_main(["status", str(tmp_path / "p")]) == 0
+    assert ("robots: made with the base at (-0.2, -0.7, 0.112) m, yaw 90°; this herd stands it "
+            "at (0.8, -0.8, 0.112) m, yaw 180°") in capsys.readouterr().out
+    # a fork carries it onto this herd's robots and says so
+    info = fork(tmp_path / "p", tmp_path / "f").fork_info()
+    assert info is not None and info["changed"] == {
+        "placement": ["(-0.2, -0.7, 0.112) m, yaw 90°", "(0.8, -0.8, 0.112) m, yaw 180°"]}
+    assert RunDir(tmp_path / "f").placement() == now
+    res = run(cfg.replace(max_iters=3), tmp_path / "f", resume=True,
+              sampler_factory=lambda c: FakeSampler())
+    assert res.train_iters == 3
+    assert cli_main(["status", str(tmp_path / "f")]) == 0
+    out = capsys.readouterr().out
+    assert "placement (-0.2, -0.7, 0.112) m, yaw 90° → (0.8, -0.8, 0.112) m, yaw 180°" in out
+    assert "robots:" not in out
+    # a damaged placement.json: a clear error naming it, before anything is simulated or cut
+    before = (tmp_path / "f" / "metrics.jsonl").read_bytes()
+    for bad in ('{"base": [1, 2', '{"yaw": 1}', '{"base": [1, 2, NaN], "yaw": 0}'):
+        (tmp_path / "f" / "placement.json").write_text(bad)
+        with pytest.raises(ValueError, match="placement.json: not a placement record"):
+            run(cfg.replace(max_iters=4), tmp_path / "f", resume=True,
+                sampler_factory=lambda c: FakeSampler())
+    assert (tmp_path / "f" / "metrics.jsonl").read_bytes() == before
+
+
 def test_a_fork_with_another_arm_step_limit_samples_with_it_and_eval_reads_it(tmp_path, npz_expert,
                                                                            capsys):
     from herd_core.transfer import fork
@@ -1318,6 +1365,39 @@ def test_door_timeline_sorts_failures_by_the_furthest_stage_they_reached():
                         "steps by 200 1")
 
 
+def test_door_timeline_sets_stuck_failures_beside_successes():
+    script = _reference_runs_script("door_timeline")
+    joints, arm = ["robot0_right_j0", "robot0_right_j1"], ("ARTz", "ARRx")
+    row = lambda *v: np.array(v, dtype=float)  # noqa: E731
+    # columns: handle, door panel, still, j0 end, j1 end, ARTz end, ARRx end, ARTz lag, ARRx lag,
+    # and which part touches the panel: palm, robot arm, thumb
+    parts = ["palm", "robot arm", "thumb"]
+    stalls = [np.array([row(1, 0, 0, 0, 0, 0, 0, 0.01, 0.1, 0, 0, 0),
+                        row(1, 0, 1, 0, 0, 0, 0, 0.03, 0.3, 0, 0, 0)]),
+              np.array([row(0, 1, 1, 1, 0, 1, 0, 0.2, 0.5, 0, 1, 0)] * 3
+                       + [row(0, 1, 1, 1, 0, 1, 0, 0.2, 0.5, 1, 1, 0)]),
+              np.zeros((0, 12)),   # never moved the door
+              np.array([row(1, 0, 0, 0, 1, 0, 1, 0.1, 0.1, 0, 0, 1)] * 2)]   # opened too late
+    firsts = np.array([[0, 5, 10, 20], [0, 5, 10, -1], [3, -1, -1, -1], [0, 5, 10, 250]])
+    success = np.array([True, False, False, False])
+    lines = script.stall_summary(stalls, firsts, success, joints, arm, parts)
+    assert lines[0].endswith("successes (1 episodes) / stuck failures that moved it and never "
+                             "opened it (1)")
+    assert lines[1] == "  steps: 2 / 4"
+    assert lines[2] == ("  the robot touches the handle: 100% / 0%; the door panel: 0% / 100%; "
+                        "the door stands still (< 0.1 rad/s): 50% / 100%")
+    assert lines[3] == "  robot arm joint within 0.02 rad of its range's end: j0 0% / 100%, j1 0% / 0%"
+    assert lines[4] == "  ADROIT arm command at its range's end: ARTz 0% / 100%, ARRx 0% / 0%"
+    assert lines[5] == ("  median |command − wrist| (m for slides, rad for hinges): "
+                        "ARTz 0.020 / 0.200, ARRx 0.200 / 0.500")
+    # the thumb touched the panel only in the late opener, which is in neither group
+    assert lines[6] == "  the door panel touched by: palm 0% / 25%, robot arm 0% / 100%"
+    # no stuck failure: a dash, not a division by zero
+    lines = script.stall_summary(stalls[:1], firsts[:1], success[:1], joints, arm, parts)
+    assert lines[1] == "  steps: 2 / 0" and lines[2].endswith("50% / –")
+    assert lines[6] == "  the door panel touched by: nothing"
+
+
 def test_door_timeline_plays_a_run_past_the_horizon_and_writes_nothing(tmp_path, capsys):
     script = _reference_runs_script("door_timeline")
     run_dir = RunDir.create(tmp_path / "r", {"task": "door", "robot": "sawyer", "method": "deps",
@@ -1371,9 +1451,64 @@ def test_door_timeline_counts_the_successes_that_evaluate_counts(tmp_path, capsy
     assert re.fullmatch(r"  robot arm servos at their torque limit, share of the \d+ steps before "
                         r"the door opens: j0 \d+%, j1 \d+%, j2 \d+%, j3 \d+%, j4 \d+%, "
                         r"j5 \d+%, j6 \d+%", lines[7])
+    # what holds the door once it moved: both episodes open it, so no stuck failures
+    assert lines[8].startswith("  the first 60 steps after the door moved, until it opens: "
+                               "successes (2 episodes) / stuck failures that moved it and never "
+                               "opened it (0)")
+    assert re.fullmatch(r"    steps: \d+ / 0", lines[9])
+    assert re.match(r"    the robot touches the handle: \d+% / –", lines[10])
+    assert lines[14].startswith("    the door panel touched by: ")
     # the expert beside it, on F(0) too: the same episodes
-    assert lines[8] == "the DAPG expert on F(0), the same scenes, mean actions:"
-    assert [line.strip() for line in lines[9:15]] == [line.strip() for line in lines[1:7]]
+    assert lines[15] == "the DAPG expert on F(0), the same scenes, mean actions:"
+    assert [line.strip() for line in lines[16:22]] == [line.strip() for line in lines[1:7]]
+
+
+def test_door_sweep_finds_the_first_angle_at_which_the_door_meets_the_robot_arm(capsys):
+    import mujoco
+
+    from herd_core.assembly.build import ROBOT_BASE
+    from herd_core.env import make_env
+
+    script = _reference_runs_script("door_sweep")
+    env = make_env("door", "sawyer")
+    # the source robot and the target: the door swings clear of the arm at home
+    assert script.door_sweep(env, 777) == script.Sweep(None, ())
+    env.set_alpha(np.ones(D))
+    assert script.door_sweep(env, 777) == script.Sweep(None, ())
+    m, d = env.model, env.data
+    # the base moved into the door's way (0.4 m in front of its hinge): the door meets the arm
+    m.body_pos[m.body(ROBOT_BASE).id] = [0.0, -0.1, 0.112]
+    sweep = script.door_sweep(env, 777)
+    assert sweep.angle is not None and sweep.links
+    arm = {m.body(name).id for name in env.evolvable.assembly.arm.bodies}
+
+    def touches(angle: float) -> set[str]:
+        env.reset(seed=777)
+        d.qpos[env.task.hinge_adr] = angle
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        pairs = m.geom_bodyid[d.contact.geom[:d.ncon]].tolist()
+        door = m.body("door").id
+        return {m.body(b if a == door else a).name for a, b in pairs
+                if door in (a, b) and (b if a == door else a) in arm}
+
+    # the first angle on the grid: a touch there, none one step before
+    assert touches(sweep.angle) == set(sweep.links)
+    assert touches(sweep.angle - script.STEP) == set()
+    assert script.main(["--alpha", "0", "--scenes", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["door → sawyer at ‖α‖/‖1‖ 0.000, scenes 777–778:",
+                     "  robot base at (+0.800, -0.800, +0.112) m, outside the table's footprint",
+                     "  the door swings to 1.6 rad without touching the robot arm in all 2 scenes"]
+    assert [line.strip() for line in script.report(env, range(777, 779))] == [
+        "robot base at (+0.000, -0.100, +0.112) m, inside the table's footprint",
+        "the door touches the robot arm (at its home posture) in 2 of 2 scenes, 2 of them short "
+        "of the success angle 1.35 rad; first touch at 0.50 / 0.53 / 0.57 rad (min / median / max)",
+        "links touched first: robot0_right_l0 2"]
+    for bad, message in ((["--scenes", "0"], "--scenes >= 1"), (["--alpha", "2"], "alpha must be")):
+        with pytest.raises(SystemExit):
+            script.main(bad)
+        assert message in capsys.readouterr().err
 
 
 def test_joint_speed_times_a_turn_and_finds_the_source_robot_arm_confined(capsys):
