@@ -29,6 +29,7 @@ import sys
 
 import numpy as np
 
+from herd_core.assembly.parameters import body_parts
 from herd_core.cli import CLIError, parse_alpha
 from herd_core.env import HerdEnv, make_env
 from herd_core.evaluation import run_episode
@@ -40,17 +41,75 @@ from herd_core.tasks.base import SUCCESS_STEPS
 from herd_core.tasks.door import DOOR_MOVED, HANDLE_TURNED, OPEN_ANGLE
 
 NEAR_HANDLE = 0.05   # m, palm (grasp site) to handle site
+STALL_WINDOW = 60    # env steps after the door moved that StallWatch looks at (the policy's
+                     # successes open it about 53 steps after it moved)
+RANGE_END = 0.02     # rad: a robot arm joint this close to its range's end is at it
+STILL = 0.1          # rad/s: a door turning slower than this stands still
 STAGES = ("palm within 5 cm of the handle", f"handle turned (latch > {HANDLE_TURNED} rad)",
           f"door moved (> {DOOR_MOVED} rad)", f"door open (≥ {OPEN_ANGLE} rad)")
 
 
+class StallWatch:
+    """What holds the door between "moved" and "open": per env step of that stretch (at most
+    ``window`` steps from the step the door moved), whether the robot touches the handle and
+    the door panel, whether the door stands still, which robot arm joints sit at the end of
+    their range (the current α's: the virtual confinement's), which ADROIT arm commands ask for
+    their range's end, how far the wrist lags the command (``HerdEnv.arm_tracking``) and which
+    parts of the robot (:attr:`parts`) touch the door panel."""
+
+    def __init__(self, env: HerdEnv, window: int = STALL_WINDOW):
+        m = env.model
+        self.window = window
+        self.handle = m.body("latch").id
+        self.door = m.body("door").id
+        self.robot = np.zeros(m.nbody, dtype=bool)
+        asm = env.evolvable.assembly
+        assert asm is not None and env.controller is not None
+        part_of = {m.body(name).id: part for name, part in body_parts(asm).items()}
+        self.robot[list(part_of)] = True
+        self.parts = sorted(set(part_of.values()))
+        self.part_index = np.full(m.nbody, -1)
+        for body, part in part_of.items():
+            self.part_index[body] = self.parts.index(part)
+        self.joints = env.controller.arm_joint_ids
+        self.qadr = env.controller.arm_qpos
+        self.columns = 3 + len(self.joints) + 2 * len(env.task.arm_joints) + len(self.parts)
+        self.rows: list[np.ndarray] = []
+
+    def __call__(self, env: HerdEnv) -> None:
+        m, d = env.model, env.data
+        pairs = m.geom_bodyid[d.contact.geom]           # (ncon, 2)
+        robot_in = self.robot[pairs]
+        touched = lambda body: bool(((pairs == body) & robot_in[:, ::-1]).any())  # noqa: E731
+        rng = m.jnt_range[self.joints]
+        q = d.qpos[self.qadr]
+        at_end = (q - rng[:, 0] < RANGE_END) | (rng[:, 1] - q < RANGE_END)
+        track = env.arm_tracking()
+        hinge_speed = abs(float(d.qvel[m.jnt_dofadr[m.joint("door_hinge").id]]))
+        on_panel = np.zeros(len(self.parts))
+        for a, b in pairs[(pairs == self.door).any(axis=1)].tolist():
+            k = self.part_index[b if a == self.door else a]
+            if k >= 0:
+                on_panel[k] = 1.0
+        self.rows.append(np.concatenate((
+            [touched(self.handle), touched(self.door), hinge_speed < STILL],
+            at_end, track.at_limit, np.abs(track.asked - track.reached), on_panel)))
+
+    def take(self) -> np.ndarray:
+        """The rows gathered since the last take, (steps, columns)."""
+        out = np.array(self.rows) if self.rows else np.zeros((0, self.columns))
+        self.rows = []
+        return out
+
+
 def timeline(env: HerdEnv, policy, seed: int, steps: int, rng: np.random.Generator | None,
-             saturated: list[np.ndarray] | None = None) -> tuple[np.ndarray, int]:
+             saturated: list[np.ndarray] | None = None,
+             stall: StallWatch | None = None) -> tuple[np.ndarray, int]:
     """One episode of ``steps`` env steps (mean actions when ``rng`` is None). Returns per
     stage (:data:`STAGES`) the first step (0-based) it was reached, -1 if never, and the
     number of success steps within the task's horizon. ``saturated`` gathers, for each step
     within the horizon before the door opens, which robot arm servos were at their torque
-    limit."""
+    limit; ``stall`` watches the steps after the door moved and before it opens."""
     t = env.task
     acts = env.robot_arm_actuators
     limit = 0.99 * env.model.actuator_forcerange[acts, 1]
@@ -69,6 +128,8 @@ def timeline(env: HerdEnv, policy, seed: int, steps: int, rng: np.random.Generat
                 first[j] = k
         if saturated is not None and k < HORIZON and first[-1] < 0:
             saturated.append(np.abs(d.actuator_force[acts]) >= limit)
+        if stall is not None and 0 <= first[2] and first[-1] < 0 and k < first[2] + stall.window:
+            stall(env)
         k += 1
 
     hits, _ = run_episode(env, policy, seed, deterministic=rng is None, rng=rng,
@@ -77,17 +138,57 @@ def timeline(env: HerdEnv, policy, seed: int, steps: int, rng: np.random.Generat
 
 
 def play(env: HerdEnv, policy, seed: int, episodes: int, steps: int, stochastic: bool,
-         saturated: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+         saturated: list[np.ndarray] | None = None, stall: StallWatch | None = None,
+         stalls: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(episodes, stages) first steps and (episodes,) success within the horizon; the seeds
     and action noise are :func:`herd_core.evaluation.evaluate`'s. ``saturated``: see
-    :func:`timeline`."""
+    :func:`timeline`; ``stalls`` gets ``stall``'s rows of each episode."""
     firsts = np.zeros((episodes, len(STAGES)), dtype=int)
     success = np.zeros(episodes, dtype=bool)
     for i in range(episodes):
         rng = np.random.default_rng([seed, i]) if stochastic else None
-        firsts[i], hits = timeline(env, policy, seed + i, steps, rng, saturated)
+        firsts[i], hits = timeline(env, policy, seed + i, steps, rng, saturated, stall)
         success[i] = hits > SUCCESS_STEPS
+        if stall is not None and stalls is not None:
+            stalls.append(stall.take())
     return firsts, success
+
+
+def stall_summary(stalls: list[np.ndarray], firsts: np.ndarray, success: np.ndarray,
+                  joints: list[str], arm: tuple[str, ...], parts: list[str]) -> list[str]:
+    """The report's lines on :class:`StallWatch`'s rows: the successes beside the failures
+    that moved the door and never opened it (``stuck``), share of their steps (or median)."""
+    stuck = ~success & (firsts[:, 2] >= 0) & (firsts[:, 3] < 0)
+    groups = [np.concatenate([stalls[i] for i in np.flatnonzero(g)]) if g.any() else None
+              for g in (success, stuck)]
+    lines = [f"the first {STALL_WINDOW} steps after the door moved, until it opens: successes "
+             f"({int(success.sum())} episodes) / stuck failures that moved it and never opened "
+             f"it ({int(stuck.sum())})"]
+    n = len(joints)
+
+    def share(col: int | slice) -> str:
+        return " / ".join("–" if g is None or not len(g) else f"{np.mean(g[:, col]):.0%}"
+                          for g in groups)
+
+    def median(col: int) -> str:
+        return " / ".join("–" if g is None or not len(g) else f"{np.median(g[:, col]):.3f}"
+                          for g in groups)
+
+    lines.append(f"  steps: {' / '.join('0' if g is None else str(len(g)) for g in groups)}")
+    lines.append(f"  the robot touches the handle: {share(0)}; the door panel: {share(1)}; "
+                 f"the door stands still (< {STILL} rad/s): {share(2)}")
+    lines.append(f"  robot arm joint within {RANGE_END} rad of its range's end: " + ", ".join(
+        f"{name.rsplit('_', 1)[-1]} {share(3 + j)}" for j, name in enumerate(joints)))
+    lines.append("  ADROIT arm command at its range's end: " + ", ".join(
+        f"{name} {share(3 + n + j)}" for j, name in enumerate(arm)))
+    lines.append("  median |command − wrist| (m for slides, rad for hinges): " + ", ".join(
+        f"{name} {median(3 + n + len(arm) + j)}" for j, name in enumerate(arm)))
+    first_part = 3 + n + 2 * len(arm)
+    touching = [j for j in range(len(parts)) if any(
+        g is not None and len(g) and g[:, first_part + j].any() for g in groups)]
+    lines.append("  the door panel touched by: " + (", ".join(
+        f"{parts[j]} {share(first_part + j)}" for j in touching) or "nothing"))
+    return lines
 
 
 def _median(values: np.ndarray) -> str:
@@ -180,16 +281,21 @@ def main(argv: list[str] | None = None) -> int:
         env.model.actuator_forcerange[env.robot_arm_actuators] *= args.torque_scale
         print(f"  (the robot arm's torque limits × {args.torque_scale:g})", flush=True)
     saturated: list[np.ndarray] = []
-    for line in summary(*play(env, policy, args.seed, args.episodes, args.steps,
-                              args.stochastic, saturated), args.steps):
+    stalls: list[np.ndarray] = []
+    stall = StallWatch(env)
+    firsts, success = play(env, policy, args.seed, args.episodes, args.steps, args.stochastic,
+                           saturated, stall, stalls)
+    for line in summary(firsts, success, args.steps):
         print(f"  {line}", flush=True)
+    names = [env.model.joint(int(j)).name for j in env.controller.arm_joint_ids]
     if saturated:
         share = np.mean(saturated, axis=0)
-        names = [env.model.joint(int(j)).name for j in env.controller.arm_joint_ids]
         print(f"  robot arm servos at their torque limit, share of the {len(saturated)} steps "
               f"before the door opens: " + ", ".join(
                   f"{n.rsplit('_', 1)[-1]} {v:.0%}" for n, v in zip(names, share, strict=True)),
               flush=True)
+    for line in stall_summary(stalls, firsts, success, names, env.task.arm_joints, stall.parts):
+        print(f"  {line}", flush=True)
     if expert is not None:
         print(f"the DAPG expert on F(0), the same scenes, {mode} actions:", flush=True)
         source = make_env("door", cfg["robot"], alpha=np.zeros_like(alpha))
