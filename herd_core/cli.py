@@ -445,6 +445,9 @@ def _sweep_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=10, help="per robot (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--stochastic", action="store_true",
+                   help="sample actions, each scene with the same noise draws on every robot "
+                   "(default: mean)")
     _ik_max_step_argument(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -458,11 +461,13 @@ def _sweep_run(args: argparse.Namespace) -> int:
         value = args.value if args.value is not None else 1.0 if args.run is not None else 0.3
         result = sweep_parameters(policy, task, robot, base, value,
                                   parameters=names, episodes=args.episodes, seed=args.seed,
-                                  workers=args.workers, ik_max_step=_ik_max_step(args))
+                                  workers=args.workers, ik_max_step=_ik_max_step(args),
+                                  deterministic=not args.stochastic)
     except (ValueError, FileNotFoundError) as e:
         raise CLIError(str(e)) from None
     if args.json:
         print(json.dumps({"base_alpha": result.base_alpha.tolist(), "value": result.value,
+                          "stochastic": not result.deterministic,
                           "episodes": result.episodes, "base_success": result.base_success,
                           "success": dict(zip(result.names, result.success.tolist(),
                                               strict=True))}))

@@ -142,6 +142,7 @@ class SweepResult:
     success: np.ndarray         # (len(names),) success rate with that one component moved
     success_steps: np.ndarray   # (1 + len(names), episodes): the base robot's row first
     episodes: int
+    deterministic: bool = True  # mean actions; False: sampled, the same noise draws per scene
 
     def table(self) -> str:
         """The parameters, most harmful first (ties keep the evolution space's order)."""
@@ -149,7 +150,8 @@ class SweepResult:
         n = self.episodes
         lines = [f"base robot: success {self.base_success:.0%} "
                  f"({logged_rate_text(self.base_success, n)}); "
-                 f"each row moves one component to {self.value:g}"]
+                 f"each row moves one component to {self.value:g}"
+                 f"{'' if self.deterministic else '; sampled actions'}"]
         for i in order:
             lo, hi = wilson_interval(round(self.success[i] * n), n)
             lines.append(f"  {self.names[i]:24s} {self.success[i]:6.0%}"
@@ -161,7 +163,7 @@ class SweepResult:
 def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
                      parameters=None, episodes: int = 10, seed: int = 0, workers: int = 2,
                      sampler=None, horizon: int = HORIZON,
-                     ik_max_step: float = DEFAULT_IK_MAX_STEP,
+                     ik_max_step: float = DEFAULT_IK_MAX_STEP, deterministic: bool = True,
                      progress: Callable[[float], None] | None = None) -> SweepResult:
     """One-at-a-time sensitivity: the success rate of ``policy`` on the base robot F(α_base)
     and on each robot that differs from it in one evolution parameter, set to ``value``.
@@ -175,6 +177,10 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
     ``sampler``: an open :class:`herd_core.sampler.Sampler` of the same task and robot to use
     (the explorer's); else one with ``workers`` processes is started and closed here.
     ``horizon`` < 200 shortens episodes (tests; success needs more than 25 steps).
+    ``deterministic`` False plays sampled actions instead, scene i with :func:`evaluate`'s noise
+    draws ``[seed, i]`` on every robot, so that a row's drop is the parameter's and not the
+    noise's: which parameter makes the policy lose its tolerance of its own exploration noise,
+    the noise its training batches are sampled with.
     ``progress`` is called with the fraction of robots done after each sampler call."""
     from herd_core.assembly.model import evolution_space
     from herd_core.sampler import Sampler
@@ -212,7 +218,7 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
         for k in range(0, len(robots), per_call):
             group = robots[k:k + per_call]
             batch = sampler.sample(policy, np.repeat(np.array(group), episodes, axis=0),
-                                   np.tile(seeds, len(group)), deterministic=True,
+                                   np.tile(seeds, len(group)), deterministic=deterministic,
                                    noise_seeds=np.tile(noise, (len(group), 1)), horizon=horizon)
             steps[k:k + len(group)] = np.reshape([p.success_steps for p in batch.paths],
                                                  (len(group), episodes))
@@ -221,4 +227,4 @@ def sweep_parameters(policy, task: str, robot: str, base_alpha, value: float, *,
     rates = (steps > SUCCESS_STEPS).mean(axis=1)
     return SweepResult(names=names, base_alpha=base, value=float(value),
                        base_success=float(rates[0]), success=rates[1:], success_steps=steps,
-                       episodes=episodes)
+                       episodes=episodes, deterministic=deterministic)

@@ -40,6 +40,32 @@ def test_sweep_rows_are_the_evaluations_of_their_robots():
 
 
 @needs_expert
+def test_stochastic_sweep_rows_are_the_sampled_evaluations_of_their_robots(capsys):
+    # each scene keeps evaluate's noise draws [seed, i] on every robot: a row differs from the
+    # base only by its parameter
+    policy = herd_core.load_dapg_policy(dapg_policy_path("door"))
+    res = sweep_parameters(policy, "door", "sawyer", np.full(40, 0.2), 0.6,
+                           parameters=("arm_length",), episodes=3, seed=5, workers=0,
+                           deterministic=False)
+    space = herd_core.evolution_space("sawyer")
+    moved = np.full(40, 0.2)
+    moved[space.names.index("arm_length")] = 0.6
+    for row, alpha in enumerate((np.full(40, 0.2), moved)):
+        ref = evaluate(policy, "door", "sawyer", alpha, episodes=3, seed=5, deterministic=False)
+        np.testing.assert_array_equal(res.success_steps[row], ref.success_steps)
+    mean = evaluate(policy, "door", "sawyer", moved, episodes=3, seed=5)
+    assert not np.array_equal(res.success_steps[1], mean.success_steps)   # noise was played
+    assert not res.deterministic and res.table().splitlines()[0].endswith("; sampled actions")
+    args = ["sweep", "--task", "door", "--robot", "sawyer", "--policy",
+            str(dapg_policy_path("door")), "--episodes", "1", "--workers", "0",
+            "--parameters", "arm_length", "--json"]
+    assert cli_main([*args, "--stochastic"]) == 0
+    assert json.loads(capsys.readouterr().out)["stochastic"] is True
+    assert cli_main(args) == 0
+    assert json.loads(capsys.readouterr().out)["stochastic"] is False
+
+
+@needs_expert
 def test_sweep_cli_json_and_bad_input(tmp_path, capsys):
     args = ["sweep", "--task", "door", "--robot", "sawyer", "--policy",
             str(dapg_policy_path("door")), "--episodes", "1", "--workers", "0"]
