@@ -218,6 +218,9 @@ def _transfer_run(args: argparse.Namespace) -> int:
 def _fork_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", type=Path, metavar="RUN", help="a stopped transfer run folder")
     p.add_argument("--out", type=Path, required=True, help="the new run folder")
+    p.add_argument("--log-std-shift", type=float, default=0.0, metavar="X",
+                   help="move every action's log_std by X <= 0 in the policy the fork starts "
+                   "from (down to min_log_std): less exploration noise, once")
     _override_arguments(p.add_argument_group(
         "settings to change from the fork's first step on (TransferConfig fields)"))
 
@@ -226,7 +229,7 @@ def _fork_run(args: argparse.Namespace) -> int:
     from herd_core.transfer import fork
 
     try:
-        new = fork(args.run, args.out, **_overrides(args))
+        new = fork(args.run, args.out, log_std_shift=args.log_std_shift, **_overrides(args))
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         raise CLIError(str(e)) from None
     from herd_core.runs import fork_changes_text

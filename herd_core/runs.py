@@ -68,7 +68,7 @@ import os
 import tempfile
 import time
 import zipfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -515,9 +515,13 @@ class RunDir:
 
     def branch(self, dest: str | Path, config: Mapping[str, Any],
                changed: Mapping[str, tuple[Any, Any]],
-               placement: Mapping[str, Any] | None = None) -> RunDir:
+               placement: Mapping[str, Any] | None = None,
+               edit_policy: Callable[[GaussianMLPPolicy], GaussianMLPPolicy] | None = None
+               ) -> RunDir:
         """Branch this stopped run, as its last checkpoint left it, into the new folder ``dest``
         with ``config`` (without "format") as its config.json, and record the fork there.
+        ``edit_policy`` (the checkpoint's policy → the fork's first policy) changes the policy
+        the fork starts from; ``changed`` must say how.
 
         The fork shares what cannot change: the metrics up to the checkpoint's
         ``metrics_bytes`` (lines a kill left uncommitted stay behind) and the finished phases
@@ -564,6 +568,8 @@ class RunDir:
                             shutil.copyfile(part, new.phases_dir / part.name)
             for name in (state["policy"], state["baseline"]):
                 shutil.copyfile(self.checkpoint_dir / name, new.checkpoint_dir / name)
+            if edit_policy is not None:
+                edit_policy(checkpoint[1]).save(new.checkpoint_dir / state["policy"])
             shutil.copyfile(self.state_path, new.state_path)
             atomic_write_json(new.fork_path, {
                 "format": FORK_FORMAT, "parent": str(self.path.resolve()),

@@ -82,6 +82,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -616,7 +617,8 @@ def with_log_std_floor(policy: GaussianMLPPolicy, floor: float) -> GaussianMLPPo
     return policy
 
 
-def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
+def fork(parent: str | Path, out: str | Path, *, log_std_shift: float = 0.0,
+         **changes: Any) -> RunDir:
     """Branch the stopped run ``parent`` at its last checkpoint into the new folder ``out``,
     with ``changes`` to its settings (``eval_deterministic=False``, ``q=0.6``, ...): resuming
     ``out`` goes on from the parent's last step under the new settings, and the parent is only
@@ -626,7 +628,16 @@ def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
     checkpoint), so its counts of episodes, iterations and run time include what the parent
     spent to get there; ``out/fork.json`` says from where, at which step, and what changed.
     Settings in :data:`FORK_FIXED` cannot change; every other value is checked as a new run's
-    would be, before anything is written."""
+    would be, before anything is written.
+
+    ``log_std_shift`` (≤ 0) is not a setting but a one-time change of the policy the fork
+    starts from: every action's log_std moves by it, down to the fork's ``min_log_std``. Under
+    the sparse reward a training batch of the policy's sampled actions may hold no success at
+    all while its mean actions pass the evaluations (the README's "The hard part"); NPG then has
+    no signal to shrink the noise by itself. fork.json records it as ``log_std_shift``."""
+    log_std_shift = float(log_std_shift)
+    if not (math.isfinite(log_std_shift) and log_std_shift <= 0.0):
+        raise ValueError(f"log_std_shift must be a finite number <= 0, got {log_std_shift}")
     src = RunDir.read_only(parent)
     saved = src.config()
     alpha_dim_saved = saved.pop("alpha_dim", None)
@@ -653,7 +664,15 @@ def fork(parent: str | Path, out: str | Path, **changes: Any) -> RunDir:
     moved = src.placement_moved()
     if moved is not None:
         changed["placement"] = (placement_text(moved[0]), placement_text(moved[1]))
-    return src.branch(out, config, changed, base_pose_record(cfg.task, cfg.robot))
+    edit = None
+    if log_std_shift != 0.0:
+        changed["log_std_shift"] = (0.0, log_std_shift)
+
+        def edit(policy: GaussianMLPPolicy) -> GaussianMLPPolicy:
+            policy.log_std = np.maximum(policy.log_std + log_std_shift, cfg.min_log_std)
+            return policy
+
+    return src.branch(out, config, changed, base_pose_record(cfg.task, cfg.robot), edit)
 
 
 def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bool = False,

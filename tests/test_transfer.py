@@ -1048,6 +1048,41 @@ def test_a_fork_with_a_higher_log_std_floor_lifts_the_exploration_noise_from_its
         fork(tmp_path / "p", tmp_path / "g", min_log_std=float("nan"))
 
 
+def test_a_fork_with_a_log_std_shift_starts_from_the_quieter_policy(tmp_path, npz_expert,
+                                                                       capsys):
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=3)
+    run(cfg, tmp_path / "p", sampler_factory=lambda c: FakeSampler())
+    _, parent_policy, _ = RunDir(tmp_path / "p").load_checkpoint()  # type: ignore[misc]
+    # the fake expert's log_std lie about -1: shifted by -1.5 some fall below the fork's floor
+    info = fork(tmp_path / "p", tmp_path / "f", log_std_shift=-1.5,
+                min_log_std=-2.5).fork_info()
+    assert info is not None and info["changed"] == {"min_log_std": [-3.0, -2.5],
+                                                    "log_std_shift": [0.0, -1.5]}
+    _, policy, _ = RunDir(tmp_path / "f").load_checkpoint()  # type: ignore[misc]
+    expected = np.maximum(parent_policy.log_std - 1.5, -2.5)
+    np.testing.assert_array_equal(policy.log_std, expected)
+    assert (expected == -2.5).any() and (expected > -2.5).any()
+    for a, b in zip(policy.weights, parent_policy.weights, strict=True):
+        np.testing.assert_array_equal(a, b)       # only the noise changed
+    # the parent is only read; the fork goes on from there
+    _, again, _ = RunDir(tmp_path / "p").load_checkpoint()  # type: ignore[misc]
+    np.testing.assert_array_equal(again.log_std, parent_policy.log_std)
+    res = run(cfg.replace(max_iters=5, min_log_std=-2.5), tmp_path / "f", resume=True,
+              sampler_factory=lambda c: FakeSampler())
+    assert res.train_iters == 5
+    assert cli_main(["status", str(tmp_path / "f")]) == 0
+    assert "log_std_shift 0.0 → -1.5" in capsys.readouterr().out
+    for bad in (0.5, float("nan")):
+        with pytest.raises(ValueError, match="log_std_shift must be a finite number <= 0"):
+            fork(tmp_path / "p", tmp_path / "g", log_std_shift=bad)
+    assert cli_main(["fork", str(tmp_path / "p"), "--out", str(tmp_path / "g"),
+                     "--log-std-shift", "1"]) == 2
+    assert "log_std_shift must be a finite number <= 0" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
+
+
 def test_a_run_records_its_placement_and_resumes_only_on_those_robots(tmp_path, npz_expert,
                                                                       capsys):
     from herd_core.assembly.placement import FIRST_BASE_POSE, base_pose_record
