@@ -664,15 +664,14 @@ def fork(parent: str | Path, out: str | Path, *, log_std_shift: float = 0.0,
     moved = src.placement_moved()
     if moved is not None:
         changed["placement"] = (placement_text(moved[0]), placement_text(moved[1]))
-    edit = None
+    def quieter(policy: GaussianMLPPolicy) -> GaussianMLPPolicy:
+        policy.log_std = np.maximum(policy.log_std + log_std_shift, cfg.min_log_std)
+        return policy
+
     if log_std_shift != 0.0:
         changed["log_std_shift"] = (0.0, log_std_shift)
-
-        def edit(policy: GaussianMLPPolicy) -> GaussianMLPPolicy:
-            policy.log_std = np.maximum(policy.log_std + log_std_shift, cfg.min_log_std)
-            return policy
-
-    return src.branch(out, config, changed, base_pose_record(cfg.task, cfg.robot), edit)
+    return src.branch(out, config, changed, base_pose_record(cfg.task, cfg.robot),
+                      quieter if log_std_shift != 0.0 else None)
 
 
 def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bool = False,
