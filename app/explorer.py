@@ -546,6 +546,9 @@ class Explorer:
                                                     self.replay.act_dim)).copy()
         value, episodes = float(self.sweep_value_number.value), int(self.sweep_episodes_number.value)
         cfg = self.config
+        # as the Replay tab plays it: sampled actions show what costs the policy its tolerance
+        # of its own exploration noise, which is all a sparse-reward training batch sees
+        deterministic = self.replay.deterministic
 
         def job(report: Callable[[float, str], None], check: Callable[[], None]) -> Any:
             sampler = self._ensure_sampler()
@@ -557,12 +560,13 @@ class Explorer:
             return sweep_parameters(policy, cfg.task, cfg.robot, alpha, value,
                                     episodes=episodes, seed=cfg.seed, sampler=sampler,
                                     horizon=cfg.deps.horizon, ik_max_step=sampler.ik_max_step,
-                                    progress=progress)
+                                    deterministic=deterministic, progress=progress)
 
         if not self._submit_job("sweep", job, self._sweep_done, self.sweep_md):
             return
         self.sweep_md.content = (f"sweeping at mean α = {alpha.mean():.3f}: {self.space.dim} "
-                                 f"robots + the base, {episodes} episode(s) each...")
+                                 f"robots + the base, {episodes} episode(s) each, "
+                                 f"{'mean' if deterministic else 'sampled'} actions...")
 
     def _sweep_done(self, result: Any, error: BaseException | None) -> None:
         from herd_core.evaluation import logged_rate_text
@@ -578,7 +582,8 @@ class Explorer:
         self.sweep_md.content = (
             f"base robot: success **{result.base_success:.0%}** "
             f"({logged_rate_text(result.base_success, result.episodes)}; "
-            f"{result.episodes} episodes per robot); most harmful: "
+            f"{result.episodes} episodes per robot, "
+            f"{'mean' if result.deterministic else 'sampled'} actions); most harmful: "
             + ", ".join(f"{result.names[i]} ({result.success[i]:.0%})" for i in worst))
 
     def _take_step(self) -> None:

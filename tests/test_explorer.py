@@ -334,7 +334,18 @@ def test_sweep_button_gives_one_bar_per_parameter(ex: Explorer) -> None:
     assert ex.job_bar.value == 100.0, ex.sweep_md.content
     assert count_bars(ex.sweep_bars.content) == ex.space.dim
     assert "base robot: success" in ex.sweep_md.content and "95 % interval" in ex.sweep_md.content
+    assert "mean actions" in ex.sweep_md.content
     assert not ex.sweep_button.disabled and not ex.jacobian_button.disabled
+    # sampled actions, as the Replay tab plays them
+    ex.deterministic_box.value = False
+    try:
+        ex.sweep_button.value = True
+        assert ex.wait_for_jobs()
+        assert "sampled actions" in ex.sweep_md.content, ex.sweep_md.content
+        assert count_bars(ex.sweep_bars.content) == ex.space.dim
+    finally:
+        ex.deterministic_box.value = True     # the explorer is shared by the module's tests
+        ex.settle()
 
 
 def test_bad_policy_file_shows_an_error_and_keeps_running(ex: Explorer, tmp_path: Path) -> None:
