@@ -1,7 +1,9 @@
 """How a policy's sampled success depends on its arm actions' exploration noise: the run's
 policy played with sampled actions on the same scenes and the same noise draws, with its log_std
 as it is, and with each ADROIT arm action's log_std (then all of them together) set to each of
-``--log-std``'s values.
+``--log-std``'s values; with ``--shift``, also every action's log_std (arm and hand) moved by
+each of its values, beside the mean actions' success on the same scenes: how much of the
+mean's success the sampled policy would keep with less noise (``herd fork --log-std-shift``).
 
 NPG shrinks the arm actions' log_std until mjrl's floor holds it (``TransferConfig.min_log_std``,
 −3): whether that floor binds, and how much success the noise it leaves costs, is what the rows
@@ -55,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--phase", type=int, help="the policy that ended this phase, on its robot")
     p.add_argument("--log-std", type=_floats, default=[-4.0, -3.5, -2.5],
                    help="values to try, comma-separated, written --log-std=-4,-3 (default -4,-3.5,-2.5)")
+    p.add_argument("--shift", type=_floats, default=[],
+                   help="also move every action's log_std by each value, comma-separated, "
+                   "written --shift=-1,-2")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("need --episodes >= 1")
@@ -88,6 +93,15 @@ def main(argv: list[str] | None = None) -> int:
         every = success(with_log_std(policy, list(range(len(arm))), value))
         print(f"  log_std {value:+.2f}: alone {', '.join(cells)}; all {len(arm)} together "
               f"{every} (of {args.episodes})", flush=True)
+    if args.shift:
+        mean = sum(run_episode(env, policy, int(s))[0] > SUCCESS_STEPS for s in seeds)
+        cells = []
+        for shift in args.shift:
+            quieter = policy.copy()
+            quieter.log_std = quieter.log_std + shift
+            cells.append(f"{shift:+g}: {success(quieter)}")
+        print(f"  every action's log_std moved by {', '.join(cells)}; mean actions {mean} "
+              f"(of {args.episodes})")
     return 0
 
 
