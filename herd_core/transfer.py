@@ -117,7 +117,7 @@ RUNTIME_FIELDS = ("max_iters", "workers", "envs_per_worker")
 # mean something under them. Everything else (the evaluation protocol, q, ξ, λ, the NPG step,
 # the batch size, ...) may change from the fork's first step on.
 FORK_FIXED = ("task", "robot", "method", "expert", "seed", "horizon", "policy_hidden",
-              "value_hidden", "scratch_init_log_std", "reward")
+              "value_hidden", "scratch_init_log_std")
 _SEED_HIGH = 2**31 - 1
 
 
@@ -628,7 +628,9 @@ def fork(parent: str | Path, out: str | Path, *, log_std_shift: float = 0.0,
     checkpoint), so its counts of episodes, iterations and run time include what the parent
     spent to get there; ``out/fork.json`` says from where, at which step, and what changed.
     Settings in :data:`FORK_FIXED` cannot change; every other value is checked as a new run's
-    would be, before anything is written.
+    would be, before anything is written. A new ``reward`` changes the returns that NPG, the
+    value baseline and DEPS's Jacobian see from the fork's first step on; the baseline carries
+    over and refits to them, and success (evaluations, phase ends) is counted as before.
 
     ``log_std_shift`` (≤ 0) is not a setting but a one-time change of the policy the fork
     starts from: every action's log_std moves by it, down to the fork's ``min_log_std``. Under

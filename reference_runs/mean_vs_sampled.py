@@ -6,10 +6,15 @@ A DEPS phase ends on a deterministic evaluation (the policy's mean); NPG trains 
 policy. When the two part (``herd status``: "this phase, its first → last … iterations"), this
 says at which stage of the task the mean policy stops. It uses a run's newest checkpoint on the
 robot it is training on, or with ``--phase N`` the policy that ended phase N on that phase's
-robot. Stochastic episodes draw their noise as :func:`herd_core.evaluation.evaluate` does. It
+robot (``--phase 64,184,234``: each of those, one after the other). Stochastic episodes draw
+their noise as :func:`herd_core.evaluation.evaluate` does. ``--by-door`` splits every count into
+the scenes whose door frame stands nearer (y < 0.30 m, the middle of gymnasium's draw) and the
+further ones: a policy that serves only one half of the door positions succeeds about half the
+time, and under the sparse reward the half it never serves gives NPG nothing to follow. It
 writes nothing, so it can run beside the live transfer.
 
     python reference_runs/mean_vs_sampled.py reference_runs/door_sawyer_deps_v4
+    python reference_runs/mean_vs_sampled.py reference_runs/door_sawyer_deps_v6 --phase 130,184 --by-door
 """
 
 from __future__ import annotations
@@ -67,7 +72,37 @@ def play(env, policy, seed: int, rng: np.random.Generator | None,
             touched.update(parts[b] for b in pair.tolist() if b in parts)
 
     hits, _ = run_episode(env, policy, seed, deterministic=rng is None, rng=rng, on_step=watch)
-    return {"hits": hits, **far, "touched": touched}
+    door_y = float(task.read_scene(env.model)["door_body_pos"][1])
+    return {"hits": hits, **far, "touched": touched, "door_y": door_y}
+
+
+# The middle of gymnasium-robotics' draw of the door frame's y, [0.25, 0.35] m: one fixed split,
+# so that the halves of different phases (and runs) are the same scenes.
+NEAR_DOOR_Y = 0.30
+
+
+def outcome_lines(rows: list[dict]) -> tuple[str, str]:
+    """Success and the furthest stage reached, and what touched the handle, over ``rows``."""
+    hits = np.array([r["hits"] for r in rows])
+    latch = np.array([r["latch"] for r in rows])
+    hinge = np.array([r["hinge"] for r in rows])
+    gap = np.array([r["gap"] for r in rows])
+    return (f"success {rate_text(int(np.sum(hits > SUCCESS_STEPS)), len(rows))}"
+            f"; handle turned in {int(np.sum(latch > HANDLE_TURNED))}, door moved in "
+            f"{int(np.sum(hinge > DOOR_MOVED))}, door open in {int(np.sum(hinge >= OPEN_ANGLE))}"
+            f"; closest palm–handle distance, median {100 * np.median(gap):.1f} cm",
+            f"touched the handle, scenes per part: {touch_counts(rows)}")
+
+
+def phase_list(text: str) -> list[int]:
+    """"64,184" → [64, 184] (argparse type)."""
+    try:
+        phases = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"phases must be integers separated by commas, got {text!r}") from None
+    if any(x < 0 for x in phases):
+        raise argparse.ArgumentTypeError(f"phases are numbered from 0, got {text!r}")
+    return phases
 
 
 def touch_counts(rows: list[dict]) -> str:
@@ -84,7 +119,10 @@ def touch_counts(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("run", type=run_folder_argument, help="a door run folder")
-    p.add_argument("--phase", type=int, help="the policy that ended this phase, on its robot")
+    p.add_argument("--phase", type=phase_list, default=[None], metavar="N[,N...]",
+                   help="the policy that ended this phase, on its robot (several: each in turn)")
+    p.add_argument("--by-door", action="store_true",
+                   help=f"split every count into the nearer doors (y < {NEAR_DOOR_Y} m) and the further ones")
     p.add_argument("--episodes", type=int, default=24, help="scenes, each played both ways")
     p.add_argument("--seed", type=int, default=777, help="the first scene's seed")
     p.add_argument("--per-episode", action="store_true", help="also one line per scene")
@@ -99,12 +137,20 @@ def main(argv: list[str] | None = None) -> int:
     cfg = run.config()
     if cfg.get("task") != "door":
         p.error(f"{run.path} is a {cfg.get('task')} run; this reads the door's handle and hinge")
-    try:
-        policy, what, record = run.phase_policy(args.phase)
+    try:   # every phase asked for is checked before anything is simulated
+        chosen = [run.phase_policy(phase) for phase in args.phase]
     except ValueError as e:
         p.error(str(e))
+    for policy, what, record in chosen:
+        report(run, policy, what, record, args, p)
+    return 0
+
+
+def report(run, policy, what: str, record: dict, args: argparse.Namespace,
+           p: argparse.ArgumentParser) -> None:
+    """Both ways of playing one policy on its phase's robot, as :func:`main` prints them."""
     alpha, where = phase_robot(record), f"phase {record['phase']}'s robot"
-    env = make_env("door", cfg["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
+    env = make_env("door", run.config()["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
     parts = robot_parts(env)
     unknown = sorted(set(args.no_contact) - set(parts.values()))
     if unknown:
@@ -119,22 +165,24 @@ def main(argv: list[str] | None = None) -> int:
         rows = [play(env, policy, args.seed + i,
                      None if name == "mean" else np.random.default_rng([args.seed, i]), parts)
                 for i in range(args.episodes)]
-        hits = np.array([r["hits"] for r in rows])
-        latch = np.array([r["latch"] for r in rows])
-        hinge = np.array([r["hinge"] for r in rows])
-        gap = np.array([r["gap"] for r in rows])
-        print(f"{name:>8} actions: success {rate_text(int(np.sum(hits > SUCCESS_STEPS)), args.episodes)}"
-              f"; handle turned in {int(np.sum(latch > HANDLE_TURNED))}, door moved in "
-              f"{int(np.sum(hinge > DOOR_MOVED))}, door open in {int(np.sum(hinge >= OPEN_ANGLE))}"
-              f"; closest palm–handle distance, median {100 * np.median(gap):.1f} cm")
-        print(f"          touched the handle, scenes per part: {touch_counts(rows)}")
+        groups = [("", rows)]
+        if args.by_door:
+            near = [r for r in rows if r["door_y"] < NEAR_DOOR_Y]
+            far = [r for r in rows if r["door_y"] >= NEAR_DOOR_Y]
+            groups = [(f"nearer doors ({len(near)}): ", near), (f"further doors ({len(far)}): ", far)]
+        for i, (label, group) in enumerate(groups):
+            if not group:
+                print(f"{name + ' actions:' if i == 0 else '':>16} {label}no scenes")
+                continue
+            outcome, touched = outcome_lines(group)
+            print(f"{name + ' actions:' if i == 0 else '':>16} {label}{outcome}")
+            print(f"{'':>16} {touched}")
         if args.per_episode:
             for i, r in enumerate(rows):
-                print(f"          scene {args.seed + i}: latch {r['latch']:.2f} rad, hinge "
-                      f"{r['hinge']:.2f} rad, closest {100 * r['gap']:.1f} cm, "
-                      f"{r['hits']} success steps; touched by "
+                print(f"          scene {args.seed + i}: door y {r['door_y']:.3f} m, latch "
+                      f"{r['latch']:.2f} rad, hinge {r['hinge']:.2f} rad, closest "
+                      f"{100 * r['gap']:.1f} cm, {r['hits']} success steps; touched by "
                       f"{', '.join(sorted(r['touched'])) or 'nothing'}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -1159,6 +1159,29 @@ def test_a_fork_with_another_arm_step_limit_samples_with_it_and_eval_reads_it(tm
     assert "ik_max_step must lie in (0, 1]" in capsys.readouterr().err
 
 
+def test_a_fork_with_another_reward_trains_on_it(tmp_path, npz_expert):
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=3)
+    seen = []
+
+    def factory(c):
+        seen.append(c.reward)
+        return FakeSampler()
+
+    run(cfg, tmp_path / "p", sampler_factory=factory)
+    info = fork(tmp_path / "p", tmp_path / "f", reward="dense").fork_info()
+    assert info is not None and info["changed"] == {"reward": ["sparse", "dense"]}
+    run(cfg.replace(reward="dense", max_iters=4), tmp_path / "f", resume=True,
+        sampler_factory=factory)
+    assert seen == ["sparse", "dense"]
+    assert RunDir(tmp_path / "f").config()["reward"] == "dense"
+    assert RunDir(tmp_path / "p").config()["reward"] == "sparse"
+    with pytest.raises(ValueError, match="reward"):
+        fork(tmp_path / "p", tmp_path / "g", reward="shaped-ish")
+    assert not (tmp_path / "g").exists()
+
+
 def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     from herd_core.transfer import fork
 
