@@ -59,11 +59,14 @@ def play(env, policy, seed: int, rng: np.random.Generator | None,
     touched the handle (the latch body, whose geoms the hand grasps)."""
     task = env.task
     handle = env.model.body("latch").id
-    far = {"latch": 0.0, "hinge": 0.0, "gap": np.inf}
+    far = {"latch": 0.0, "hinge": 0.0, "gap": np.inf, "arm_at_latch_peak": None}
     touched: set[str] = set()
 
     def watch(env) -> None:
-        far["latch"] = max(far["latch"], float(env.data.qpos[task.latch_adr]))
+        latch = float(env.data.qpos[task.latch_adr])
+        if latch > far["latch"] or far["arm_at_latch_peak"] is None:
+            far["arm_at_latch_peak"] = env.arm_tracking()
+        far["latch"] = max(far["latch"], latch)
         far["hinge"] = max(far["hinge"], float(env.data.qpos[task.hinge_adr]))
         far["gap"] = min(far["gap"], float(np.linalg.norm(env.data.site_xpos[task.grasp_site]
                                                           - env.data.site_xpos[task.handle_site])))
@@ -125,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"split every count into the nearer doors (y < {NEAR_DOOR_Y} m) and the further ones")
     p.add_argument("--episodes", type=int, default=24, help="scenes, each played both ways")
     p.add_argument("--seed", type=int, default=777, help="the first scene's seed")
-    p.add_argument("--per-episode", action="store_true", help="also one line per scene")
+    p.add_argument("--per-episode", action="store_true",
+                   help="also one line per scene, with what the ADROIT arm command asked and where "
+                        "the wrist was (HerdEnv.arm_tracking) when the latch was turned furthest")
     p.add_argument("--no-contact", action="append", default=[], metavar="PART",
                    help='what if PART ("little finger", "gripper base", ...) touched nothing: '
                         "its collisions are switched off (repeatable)")
@@ -178,11 +183,16 @@ def report(run, policy, what: str, record: dict, args: argparse.Namespace,
             print(f"{name + ' actions:' if i == 0 else '':>16} {label}{outcome}")
             print(f"{'':>16} {touched}")
         if args.per_episode:
+            joints = env.task.arm_joints
             for i, r in enumerate(rows):
+                arm = r["arm_at_latch_peak"]
                 print(f"          scene {args.seed + i}: door y {r['door_y']:.3f} m, latch "
                       f"{r['latch']:.2f} rad, hinge {r['hinge']:.2f} rad, closest "
                       f"{100 * r['gap']:.1f} cm, {r['hits']} success steps; touched by "
-                      f"{', '.join(sorted(r['touched'])) or 'nothing'}")
+                      f"{', '.join(sorted(r['touched'])) or 'nothing'}; at the latch's peak "
+                      "the arm asked / reached " + ", ".join(
+                          f"{j} {a:+.2f} / {b:+.2f}"
+                          for j, a, b in zip(joints, arm.asked, arm.reached, strict=True)))
 
 
 if __name__ == "__main__":
