@@ -134,9 +134,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-contact", action="append", default=[], metavar="PART",
                    help='what if PART ("little finger", "gripper base", ...) touched nothing: '
                         "its collisions are switched off (repeatable)")
+    p.add_argument("--torque-scale", type=float, default=1.0,
+                   help="multiply the robot arm servos' torque limits by this (default 1), as "
+                        "door_timeline.py does: whether the robot's strength is what fails")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
+    if not (np.isfinite(args.torque_scale) and args.torque_scale > 0):
+        p.error(f"--torque-scale must be a positive number, got {args.torque_scale}")
     route_mujoco_warnings()
     run = args.run
     cfg = run.config()
@@ -157,6 +162,9 @@ def report(run, policy, what: str, record: dict, args: argparse.Namespace,
     alpha, where = phase_robot(record), f"phase {record['phase']}'s robot"
     env = make_env("door", run.config()["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
     parts = robot_parts(env)
+    if args.torque_scale != 1.0:
+        env.model.actuator_forcerange[env.robot_arm_actuators] *= args.torque_scale
+        what += f", the robot arm's torque limits × {args.torque_scale:g}"
     unknown = sorted(set(args.no_contact) - set(parts.values()))
     if unknown:
         p.error(f"--no-contact: no part {', '.join(map(repr, unknown))} on this robot; parts: "
