@@ -64,7 +64,7 @@ def play(env, policy, seed: int, rng: np.random.Generator | None,
 
     def watch(env) -> None:
         latch = float(env.data.qpos[task.latch_adr])
-        if latch > far["latch"] or far["arm_at_latch_peak"] is None:
+        if env.controller is not None and (latch > far["latch"] or far["arm_at_latch_peak"] is None):
             far["arm_at_latch_peak"] = env.arm_tracking()
         far["latch"] = max(far["latch"], latch)
         far["hinge"] = max(far["hinge"], float(env.data.qpos[task.hinge_adr]))
@@ -197,10 +197,10 @@ def report(run, policy, what: str, record: dict, args: argparse.Namespace,
                 print(f"          scene {args.seed + i}: door y {r['door_y']:.3f} m, latch "
                       f"{r['latch']:.2f} rad, hinge {r['hinge']:.2f} rad, closest "
                       f"{100 * r['gap']:.1f} cm, {r['hits']} success steps; touched by "
-                      f"{', '.join(sorted(r['touched'])) or 'nothing'}; at the latch's peak "
-                      "the arm asked / reached " + ", ".join(
+                      f"{', '.join(sorted(r['touched'])) or 'nothing'}" + ("" if arm is None else
+                      "; at the latch's peak the arm asked / reached " + ", ".join(
                           f"{j} {a:+.2f} / {b:+.2f}"
-                          for j, a, b in zip(joints, arm.asked, arm.reached, strict=True)))
+                          for j, a, b in zip(joints, arm.asked, arm.reached, strict=True))))
 
 
 if __name__ == "__main__":

@@ -858,9 +858,31 @@ def test_mean_vs_sampled_plays_the_same_scenes_both_ways(tmp_path, capsys):
     assert [line.split(":")[0].strip() for line in lines[3:5] + lines[7:9]] == \
         ["scene 777", "scene 778"] * 2
     assert all("; touched by " in line for line in lines[3:5] + lines[7:9])
+    assert all(re.search(r"; at the latch's peak the arm asked / reached ARTz [+-]\d\.\d\d / "
+                         r"[+-]\d\.\d\d, ARRx .*, ARRz [+-]\d\.\d\d / [+-]\d\.\d\d$", line)
+               for line in lines[3:5] + lines[7:9])
     # the same scene, played with the mean and with noise, goes differently
     assert lines[3].split(":", 1)[1] != lines[7].split(":", 1)[1]
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "r").rglob("*")) == before
+    # by door half, two phases in turn, a stronger arm: the halves add up to the whole
+    run_dir.write_phase(2, {"phase": 2, "status": "done", "alpha_start": [0.25] * D,
+                            "alpha_end": [0.3] * D},
+                        GaussianMLPPolicy.random(OBS, ACT, seed=1, init_log_std=-1.0))
+    assert script.main([str(tmp_path / "r"), "--phase", "1,2", "--episodes", "4", "--by-door",
+                        "--torque-scale", "2"]) == 0
+    out = capsys.readouterr().out
+    heads = [line for line in out.splitlines() if line.startswith(str(tmp_path / "r"))]
+    assert len(heads) == 2 and "phase 1's robot" in heads[0] and "phase 2's robot" in heads[1]
+    assert all("the robot arm's torque limits × 2" in line for line in heads)
+    halves = re.findall(r"nearer doors \((\d)\): success (\d) of \d.*\n.*\n.*further doors "
+                        r"\((\d)\): success (\d) of", out)
+    assert len(halves) == 4 and all(int(n) + int(f) == 4 for n, _, f, _ in halves)
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--phase", "1,x"])
+    assert "phases must be integers separated by commas" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "r"), "--torque-scale", "0"])
+    assert "--torque-scale must be a positive number" in capsys.readouterr().err
     # a folder that is not a run, a run of another task, a phase without a policy
     (tmp_path / "h").mkdir()
     with pytest.raises(SystemExit):
@@ -872,8 +894,9 @@ def test_mean_vs_sampled_plays_the_same_scenes_both_ways(tmp_path, capsys):
         script.main([str(tmp_path / "ham")])
     assert "is a hammer run" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        script.main([str(tmp_path / "r"), "--phase", "2"])
-    assert "phase 2 of" in capsys.readouterr().err
+        script.main([str(tmp_path / "r"), "--phase", "1,3"])   # checked before any is played
+    err = capsys.readouterr()
+    assert "phase 3 of" in err.err and "phase 1's robot" not in err.out
     with pytest.raises(SystemExit):
         script.main([str(tmp_path / "r"), "--phase", "1", "--no-contact", "elbow"])
     assert "--no-contact: no part 'elbow' on this robot; parts: first finger, forearm" in \
