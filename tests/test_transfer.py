@@ -1152,24 +1152,31 @@ def test_a_run_records_its_placement_and_resumes_only_on_those_robots(tmp_path, 
     assert (tmp_path / "f" / "metrics.jsonl").read_bytes() == before
 
 
-def test_a_fork_with_another_arm_step_limit_samples_with_it_and_eval_reads_it(tmp_path, npz_expert,
-                                                                           capsys):
+def _fork_and_resume(tmp_path, npz_expert, field: str, value) -> list:
+    """Run a parent for 3 iterations, fork it with ``field`` = ``value`` and resume the fork for
+    one more: what each sampler was built with, and the fork's recorded change is checked."""
     from herd_core.transfer import fork
 
     cfg = _fake_cfg(npz_expert, max_iters=3)
     seen = []
 
     def factory(c):
-        seen.append(c.ik_max_step)
+        seen.append(getattr(c, field))
         return FakeSampler()
 
     run(cfg, tmp_path / "p", sampler_factory=factory)
-    info = fork(tmp_path / "p", tmp_path / "f", ik_max_step=0.3).fork_info()
-    assert info is not None and info["changed"] == {"ik_max_step": [0.25, 0.3]}
-    run(cfg.replace(ik_max_step=0.3, max_iters=4), tmp_path / "f", resume=True,
+    info = fork(tmp_path / "p", tmp_path / "f", **{field: value}).fork_info()
+    assert info is not None and info["changed"] == {field: [getattr(cfg, field), value]}
+    run(cfg.replace(**{field: value}, max_iters=4), tmp_path / "f", resume=True,
         sampler_factory=factory)
-    assert seen == [0.25, 0.3]
-    assert RunDir(tmp_path / "f").config()["ik_max_step"] == 0.3
+    assert RunDir(tmp_path / "f").config()[field] == value
+    assert RunDir(tmp_path / "p").config()[field] == getattr(cfg, field)
+    return seen
+
+
+def test_a_fork_with_another_arm_step_limit_samples_with_it_and_eval_reads_it(tmp_path, npz_expert,
+                                                                           capsys):
+    assert _fork_and_resume(tmp_path, npz_expert, "ik_max_step", 0.3) == [0.25, 0.3]
     from herd_core.cli import _ik_max_step, build_parser
 
     def asked(*argv):
@@ -1185,21 +1192,7 @@ def test_a_fork_with_another_arm_step_limit_samples_with_it_and_eval_reads_it(tm
 def test_a_fork_with_another_reward_trains_on_it(tmp_path, npz_expert):
     from herd_core.transfer import fork
 
-    cfg = _fake_cfg(npz_expert, max_iters=3)
-    seen = []
-
-    def factory(c):
-        seen.append(c.reward)
-        return FakeSampler()
-
-    run(cfg, tmp_path / "p", sampler_factory=factory)
-    info = fork(tmp_path / "p", tmp_path / "f", reward="dense").fork_info()
-    assert info is not None and info["changed"] == {"reward": ["sparse", "dense"]}
-    run(cfg.replace(reward="dense", max_iters=4), tmp_path / "f", resume=True,
-        sampler_factory=factory)
-    assert seen == ["sparse", "dense"]
-    assert RunDir(tmp_path / "f").config()["reward"] == "dense"
-    assert RunDir(tmp_path / "p").config()["reward"] == "sparse"
+    assert _fork_and_resume(tmp_path, npz_expert, "reward", "dense") == ["sparse", "dense"]
     with pytest.raises(ValueError, match="reward"):
         fork(tmp_path / "p", tmp_path / "g", reward="shaped-ish")
     assert not (tmp_path / "g").exists()
