@@ -115,7 +115,7 @@ INITIAL_DIRECTIONS = ("sphere", "target")
 RUNTIME_FIELDS = ("max_iters", "workers", "envs_per_worker")
 # Fields a fork (:func:`fork`) keeps: the checkpointed policy, baseline and random state only
 # mean something under them. Everything else (the evaluation protocol, q, ξ, λ, the NPG step,
-# the batch size, ...) may change from the fork's first step on.
+# the batch size, the reward, ...) may change from the fork's first step on.
 FORK_FIXED = ("task", "robot", "method", "expert", "seed", "horizon", "policy_hidden",
               "value_hidden", "scratch_init_log_std")
 _SEED_HIGH = 2**31 - 1

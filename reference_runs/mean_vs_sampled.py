@@ -152,15 +152,15 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         p.error(str(e))
     for policy, what, record in chosen:
-        report(run, policy, what, record, args, p)
+        report(run, cfg["robot"], policy, what, record, args, p)
     return 0
 
 
-def report(run, policy, what: str, record: dict, args: argparse.Namespace,
+def report(run, robot: str, policy, what: str, record: dict, args: argparse.Namespace,
            p: argparse.ArgumentParser) -> None:
     """Both ways of playing one policy on its phase's robot, as :func:`main` prints them."""
     alpha, where = phase_robot(record), f"phase {record['phase']}'s robot"
-    env = make_env("door", run.config()["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
+    env = make_env("door", robot, alpha=alpha, ik_max_step=run.ik_max_step())
     parts = robot_parts(env)
     if args.torque_scale != 1.0:
         env.model.actuator_forcerange[env.robot_arm_actuators] *= args.torque_scale
