@@ -635,7 +635,8 @@ def fork(parent: str | Path, out: str | Path, *, log_std_shift: float = 0.0,
     ``log_std_shift`` (≤ 0) is not a setting but a one-time change of the policy the fork
     starts from: every action's log_std moves by it, down to the fork's ``min_log_std``. Under
     the sparse reward a training batch of the policy's sampled actions may hold no success at
-    all while its mean actions pass the evaluations (the README's "The hard part"); NPG then has
+    all while its mean actions pass the evaluations (reference_runs/FINDINGS.md, "Why the
+    training batches see few successes early"); NPG then has
     no signal to shrink the noise by itself. fork.json records it as ``log_std_shift``."""
     log_std_shift = float(log_std_shift)
     if not (math.isfinite(log_std_shift) and log_std_shift <= 0.0):
