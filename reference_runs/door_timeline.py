@@ -18,6 +18,7 @@ the time, yet with those limits tripled
 
     python reference_runs/door_timeline.py RUN --stochastic
     python reference_runs/door_timeline.py RUN --alpha 1 --stochastic   # on the target robot
+    python reference_runs/door_timeline.py RUN --ik-max-step 0.4        # with a faster arm
 
 It simulates only and writes nothing, so it can run beside the live transfer.
 """
@@ -31,6 +32,7 @@ import numpy as np
 
 from herd_core.assembly.parameters import body_parts
 from herd_core.cli import CLIError, parse_alpha
+from herd_core.control import check_ik_max_step
 from herd_core.env import HerdEnv, make_env
 from herd_core.evaluation import run_episode
 from herd_core.evolution import alpha_progress
@@ -237,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--torque-scale", type=float, default=1.0,
                    help="multiply the robot arm servos' torque limits by this (default 1): "
                         "whether the robot's strength is what the policy lacks")
+    p.add_argument("--ik-max-step", type=float,
+                   help="the robot arm controller's step limit, rad per env step (default: the "
+                        "run's): whether the arm's speed is what the policy lacks")
     p.add_argument("--expert", help="the DAPG expert beside it on F(0) (default: the task's, "
                                     "when this machine has it); 'none' to leave it out")
     args = p.parse_args(argv)
@@ -246,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--steps must be at least the task's horizon, {HORIZON}")
     if not (np.isfinite(args.torque_scale) and args.torque_scale > 0):
         p.error(f"--torque-scale must be a positive number, got {args.torque_scale}")
+    if args.ik_max_step is not None:
+        try:
+            check_ik_max_step(args.ik_max_step)
+        except ValueError as e:
+            p.error(str(e))
     route_mujoco_warnings()
     run = args.run
     cfg = run.config()
@@ -274,7 +284,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{run.path}: {what} on {robot} (‖α‖/‖1‖ {alpha_progress(alpha):.3f}), "
           f"{args.episodes} scenes (seeds {args.seed}–{args.seed + args.episodes - 1}), "
           f"{mode} actions, {args.steps} steps", flush=True)
-    env = make_env("door", cfg["robot"], alpha=alpha, ik_max_step=run.ik_max_step())
+    ik_max_step = run.ik_max_step() if args.ik_max_step is None else args.ik_max_step
+    env = make_env("door", cfg["robot"], alpha=alpha, ik_max_step=ik_max_step)
+    if args.ik_max_step is not None:
+        print(f"  (the robot arm's step limit {ik_max_step:g} rad per env step; the run's is "
+              f"{run.ik_max_step():g})", flush=True)
     if env.controller is None:
         p.error(f"{run.path}'s robot {cfg['robot']!r} has no robot arm to follow")
     if args.torque_scale != 1.0:

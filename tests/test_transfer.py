@@ -1494,6 +1494,7 @@ def test_door_timeline_plays_a_run_past_the_horizon_and_writes_nothing(tmp_path,
                          (["--episodes", "0"], "--episodes >= 1"),
                          (["--phase", "1"], "phase 1 of"),
                          (["--alpha", "1.5"], "alpha must be"),
+                         (["--ik-max-step", "0"], "ik_max_step must lie in (0, 1]"),
                          (["--expert", str(tmp_path / "missing.pickle")], "not found")):
         with pytest.raises(SystemExit):
             script.main([str(run_dir.path), *bad])
