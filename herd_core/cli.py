@@ -21,7 +21,10 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import MISSING, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from herd_core.runs import RunDir
 
 # TransferConfig fields with their own flags (the rest become generic overrides)
 _DEDICATED = ("task", "robot", "method", "expert", "seed", "workers", "max_iters")
@@ -273,17 +276,29 @@ def _ik_max_step_argument(p: argparse.ArgumentParser) -> None:
                    "run's with --run, else 0.25)")
 
 
-def _ik_max_step(args: argparse.Namespace) -> float:
-    """--ik-max-step, else the run's own setting (runs from before it have the default)."""
+def ik_max_step_setting(value: float | None, run: RunDir | None = None) -> float:
+    """An --ik-max-step value, checked; without one, ``run``'s own setting (runs from before it
+    have the default), else the default. A bad value is a :class:`CLIError`."""
     from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
+
+    try:
+        if value is None:
+            return DEFAULT_IK_MAX_STEP if run is None else run.ik_max_step()
+        return check_ik_max_step(value)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+
+
+def _ik_max_step(args: argparse.Namespace) -> float:
+    """--ik-max-step, else the --run folder's own setting (read only when needed)."""
     from herd_core.runs import RunDir
 
     try:
-        if args.ik_max_step is None and args.run is not None:
-            return RunDir.read_only(args.run).ik_max_step()
-        return check_ik_max_step(DEFAULT_IK_MAX_STEP if args.ik_max_step is None else args.ik_max_step)
+        run = (RunDir.read_only(args.run)
+               if args.ik_max_step is None and args.run is not None else None)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    return ik_max_step_setting(args.ik_max_step, run)
 
 
 def parse_alpha(text: str, dim: int):

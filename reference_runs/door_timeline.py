@@ -31,8 +31,7 @@ import sys
 import numpy as np
 
 from herd_core.assembly.parameters import body_parts
-from herd_core.cli import CLIError, parse_alpha
-from herd_core.control import check_ik_max_step
+from herd_core.cli import CLIError, ik_max_step_setting, parse_alpha
 from herd_core.env import HerdEnv, make_env
 from herd_core.evaluation import run_episode
 from herd_core.evolution import alpha_progress
@@ -251,11 +250,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--steps must be at least the task's horizon, {HORIZON}")
     if not (np.isfinite(args.torque_scale) and args.torque_scale > 0):
         p.error(f"--torque-scale must be a positive number, got {args.torque_scale}")
-    if args.ik_max_step is not None:
-        try:
-            check_ik_max_step(args.ik_max_step)
-        except ValueError as e:
-            p.error(str(e))
+    try:
+        ik_max_step = ik_max_step_setting(args.ik_max_step, args.run)
+    except CLIError as e:
+        p.error(str(e))
     route_mujoco_warnings()
     run = args.run
     cfg = run.config()
@@ -284,7 +282,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{run.path}: {what} on {robot} (‖α‖/‖1‖ {alpha_progress(alpha):.3f}), "
           f"{args.episodes} scenes (seeds {args.seed}–{args.seed + args.episodes - 1}), "
           f"{mode} actions, {args.steps} steps", flush=True)
-    ik_max_step = run.ik_max_step() if args.ik_max_step is None else args.ik_max_step
     env = make_env("door", cfg["robot"], alpha=alpha, ik_max_step=ik_max_step)
     if args.ik_max_step is not None:
         print(f"  (the robot arm's step limit {ik_max_step:g} rad per env step; the run's is "
