@@ -356,9 +356,9 @@ class _Loop:
         record = {"step": s["step"], **record,
                   "sim_episodes": s["sim_episodes"], "env_steps": s["env_steps"],
                   "train_iters": s["train_iters"], "evaluations": s["evaluations"],
-                  "wall_time": round(self.wall(), 3)}
+                  "wall_time": round(wall := self.wall(), 3)}
         s["step"] += 1
-        s["wall_time"] = self.wall()
+        s["wall_time"] = wall
         if self.run is not None:
             s["metrics_bytes"] = self.run.append_metric(record)
             state = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}
@@ -552,7 +552,9 @@ class _Loop:
                               success_rate=s["last_success_rate"],
                               sim_episodes=s["sim_episodes"], env_steps=s["env_steps"],
                               train_iters=s["train_iters"], evaluations=s["evaluations"],
-                              phases=s["phase"], steps=s["step"], wall_time=self.wall(),
+                              # the last committed step's time: resuming a finished run
+                              # must not count its start-up as run time
+                              phases=s["phase"], steps=s["step"], wall_time=float(s["wall_time"]),
                               run_dir=self.run.path if self.run else None)
 
     def loop(self) -> TransferResult:

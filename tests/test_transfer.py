@@ -169,7 +169,14 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     assert res.steps == len(metrics)
     n_eval = sum(m["success_rate"] is not None for m in metrics)
     assert res.evaluations == n_eval
-    assert json.loads((tmp_path / "r" / "result.json").read_text())["status"] == "done"
+    result_json = (tmp_path / "r" / "result.json").read_bytes()
+    assert json.loads(result_json)["status"] == "done"
+    assert json.loads(result_json)["wall_time"] == pytest.approx(metrics[-1]["wall_time"], abs=5e-4)
+    # resuming a finished run changes nothing on disk, its run time included
+    again = run(_fake_cfg(npz_expert, max_iters=200), tmp_path / "r", resume=True,
+                sampler_factory=lambda c: FakeSampler())
+    assert again.wall_time == res.wall_time and again.sim_episodes == res.sim_episodes
+    assert (tmp_path / "r" / "result.json").read_bytes() == result_json
     assert GaussianMLPPolicy.load(tmp_path / "r" / "policy.npz").obs_dim == OBS
     st = run_status(tmp_path / "r")
     assert st.state == "finished" and st.pid is None and st.phases_done == res.phases
