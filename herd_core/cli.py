@@ -219,7 +219,7 @@ def _transfer_run(args: argparse.Namespace) -> int:
 
 # -- fork ---------------------------------------------------------------------------------------
 def _fork_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", type=Path, metavar="RUN", help="a stopped transfer run folder")
+    p.add_argument("run", type=Path, metavar="RUN", help="a stopped or finished transfer run folder")
     p.add_argument("--out", type=Path, required=True, help="the new run folder")
     p.add_argument("--log-std-shift", type=float, default=0.0, metavar="X",
                    help="move every action's log_std by X <= 0 in the policy the fork starts "
@@ -686,10 +686,14 @@ def _count_lines(st, lines: list[str], transfer: bool) -> None:
     if ev is not None:
         at = _settings_at(st, ev)
         kind = _evaluation_kind(at)
-        how = (f"{at.get('eval_episodes')} {kind} episodes; q = {at.get('q')}" if transfer
-               else kind)
+        # a final confirmation's record says its own count; the final phase passes at
+        # target_success, every other phase at q
+        episodes = ev.get("episodes", at.get("eval_episodes"))
+        bar = (f"target_success = {at.get('target_success')}"
+               if str(ev.get("kind", "")).startswith("final") else f"q = {at.get('q')}")
+        how = f"{episodes} {kind} episodes; {bar}" if transfer else kind
         # a 24-episode pass of q = 0.667 is compatible with a policy that succeeds half the time
-        count = logged_rate_text(ev["success_rate"], at.get("eval_episodes") if transfer else None)
+        count = logged_rate_text(ev["success_rate"], episodes if transfer else None)
         lines.append(f"  last evaluation: success {ev['success_rate']:.3f}"
                      f"{f' = {count}' if count else ''} ({ev['kind']}, {how})")
     lines.append(f"  {last['train_iters']:,} NPG iterations, {last['sim_episodes']:,} simulation "

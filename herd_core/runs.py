@@ -26,7 +26,9 @@ Layout (everything JSON or ``.npz`` read with ``allow_pickle=False``; nothing is
 
 A metrics record holds at least: ``step`` (0, 1, ...), ``kind`` (``check``: line 5 of
 Algorithm 1, ``jacobian``, ``train``: one NPG iteration, ``final_check``: the first evaluation
-on F(1), ``final_train``: an NPG iteration on F(1)), ``phase``, ``e`` (iteration in the phase),
+on F(1), ``final_train``: an NPG iteration on F(1), ``final_confirm``: the fresh evaluation
+of ``final_confirm_episodes`` that must confirm a passing one, its count in ``episodes``),
+``phase``, ``e`` (iteration in the phase),
 ``alpha`` (list, α when the step began), ``alpha_progress`` (‖α‖/‖1‖), ``alpha_mean``,
 ``success_rate`` (this step's evaluation, with mean actions unless ``eval_deterministic`` is
 false, or null when it evaluated nothing),
@@ -516,12 +518,14 @@ class RunDir:
     def branch(self, dest: str | Path, config: Mapping[str, Any],
                changed: Mapping[str, tuple[Any, Any]],
                placement: Mapping[str, Any] | None = None,
-               edit_policy: Callable[[GaussianMLPPolicy], GaussianMLPPolicy] | None = None
+               edit_policy: Callable[[GaussianMLPPolicy], GaussianMLPPolicy] | None = None,
+               edit_state: Callable[[dict[str, Any]], dict[str, Any]] | None = None
                ) -> RunDir:
-        """Branch this stopped run, as its last checkpoint left it, into the new folder ``dest``
-        with ``config`` (without "format") as its config.json, and record the fork there.
-        ``edit_policy`` (the checkpoint's policy → the fork's first policy) changes the policy
-        the fork starts from; ``changed`` must say how.
+        """Branch this stopped (or finished) run, as its last checkpoint left it, into the new
+        folder ``dest`` with ``config`` (without "format") as its config.json, and record the
+        fork there. ``edit_policy`` (the checkpoint's policy → the fork's first policy) and
+        ``edit_state`` (its state.json → the fork's) change where the fork starts from;
+        ``changed`` must say how. A finished run's result.json and policy.npz stay behind.
 
         The fork shares what cannot change: the metrics up to the checkpoint's
         ``metrics_bytes`` (lines a kill left uncommitted stay behind) and the finished phases
@@ -531,8 +535,6 @@ class RunDir:
         leaves no half-made run behind."""
         import shutil
 
-        if (self.path / "result.json").is_file():
-            raise ValueError(f"{self.path} has finished; a fork continues a stopped run")
         pid = lock_holder(self.path)
         if pid is not None:
             raise ValueError(f"{self.path}: a transfer (pid {pid}) is still writing it; stop it "
@@ -570,7 +572,10 @@ class RunDir:
                 shutil.copyfile(self.checkpoint_dir / name, new.checkpoint_dir / name)
             if edit_policy is not None:
                 edit_policy(checkpoint[1]).save(new.checkpoint_dir / state["policy"])
-            shutil.copyfile(self.state_path, new.state_path)
+            if edit_state is None:
+                shutil.copyfile(self.state_path, new.state_path)
+            else:
+                atomic_write_json(new.state_path, edit_state(read_json(self.state_path)))
             atomic_write_json(new.fork_path, {
                 "format": FORK_FORMAT, "parent": str(self.path.resolve()),
                 "step": state["step"], "phase": state["phase"],
@@ -783,6 +788,8 @@ def phase_trend(metrics: list[dict[str, Any]], window: int = 500, least: int = 1
         return None
     phase, stretch = metrics[-1].get("phase"), []
     for m in reversed(metrics):
+        if m.get("kind") == "final_confirm" and m.get("phase") == phase:
+            continue    # a confirmation that failed interrupts the final training, not ends it
         if (m.get("phase") != phase or m.get("kind") not in TRAINING_KINDS
                 or int(m.get("step", 0)) < since_step):
             break

@@ -35,8 +35,10 @@ the policy drift, prior-implementations.md §7.3).
 ``scratch`` — a fresh (32, 32) policy trained on F(1) with the sparse or dense reward.
 
 All methods end with a *final phase* at α = 1: a fresh ``final_check`` evaluation (not for
-scratch), then training on F(1) until the evaluation reaches ``target_success`` (0.8). The
-final robot is always accepted on an evaluation made on it (no stale result, §7.2).
+scratch), then training on F(1) until the evaluation reaches ``target_success`` (0.8), then a
+``final_confirm`` evaluation of ``final_confirm_episodes`` (96) fresh episodes that must reach
+it too, or training goes on. The final robot is always accepted on an evaluation made on it
+(no stale result, §7.2).
 
 A flat Jacobian sample: with deterministic rollouts on common scenes and the sparse return,
 every one of the n+1 robots can fail (or succeed) alike on one scene, so that all ρ_i are equal
@@ -58,12 +60,22 @@ already reaches the phase's threshold (``eval_on_batch_success``). ``eval_determ
 samples the actions instead, as training does: NPG improves the sampled policy, and late in a
 hand-to-robot transfer its mean can get worse while the sampled policy gets better.
 
+Why the end is confirmed: the final phase evaluates every few iterations and stops at the first
+evaluation that reaches 0.8, so a policy that succeeds 70 % of the time, which reaches 20 of 24
+in about one evaluation out of nine, passes within a few dozen iterations: DEPS's first finished
+reference run did, and succeeded in 169 of 240 fresh episodes (reference_runs/FINDINGS.md,
+"α = 1"). The confirmation is a second, independent and larger sample, taken only once the
+first has passed, so it costs 96 episodes per lucky pass rather than per evaluation.
+``final_confirm_episodes = 0`` stops at the first pass, as runs made before the setting did.
+
 Forks
 -----
 :func:`fork` (``herd fork RUN --out NEW --eval-deterministic false``) branches a stopped run
 at its last checkpoint into a new folder under changed settings, to try another protocol from
 where a long run has got to without losing or touching it. A fork's counts include its
-parent's; its ``fork.json`` names the parent, the step and the changes.
+parent's; its ``fork.json`` names the parent, the step and the changes. A fork of a finished
+run opens a new final phase on F(1) (a ``final_check`` under the fork's settings, then training
+as needed), so that a run finished under one end criterion can be held to another.
 
 Accounting
 ----------
@@ -132,7 +144,7 @@ def reaches(rate: float, threshold: float) -> bool:
 class TransferConfig(JsonConfig):
     """Everything a transfer run depends on; defaults are the paper's (table 5)."""
 
-    ABSENT: ClassVar[dict[str, Any]] = {"bootstrap_time_limit": True}
+    ABSENT: ClassVar[dict[str, Any]] = {"bootstrap_time_limit": True, "final_confirm_episodes": 0}
 
     task: str = "door"
     robot: str = "sawyer"
@@ -146,6 +158,9 @@ class TransferConfig(JsonConfig):
     lambda1: float = 0.995           # λ₁: shrink ratio of the β window
     q: float = 0.667                 # success-rate threshold of a phase (and of line 5)
     target_success: float = 0.8      # success rate required on F(1) to finish
+    # fresh episodes on F(1) that must reach target_success too once an evaluation has
+    # (module docstring, "Evaluation protocol"); 0: the first such evaluation finishes
+    final_confirm_episodes: int = 96
     initial_direction: str = "sphere"  # "sphere": line 3 of Algorithm 1; "target": along 1-α
     perturbation_mode: str = "flip"  # deltas leaving the box: "flip" or "clip" (deps.perturbed_alphas)
     jacobian_episodes: int = 1       # episodes per perturbed robot, averaged into ρ_i
@@ -225,6 +240,8 @@ class TransferConfig(JsonConfig):
         need(len(self.policy_hidden) >= 1 and min(self.policy_hidden) >= 1, "bad policy_hidden")
         need(len(self.value_hidden) >= 1 and min(self.value_hidden) >= 1, "bad value_hidden")
         need(self.eval_episodes >= 1, f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        need(self.final_confirm_episodes >= 0,
+             f"final_confirm_episodes must be >= 0, got {self.final_confirm_episodes}")
         need(self.eval_every >= 1, f"eval_every must be >= 1, got {self.eval_every}")
         need(self.max_iters is None or self.max_iters >= 0, "max_iters must be >= 0 or None")
         need(self.workers >= 0 and self.envs_per_worker >= 1, "need workers >= 0, envs_per_worker >= 1")
@@ -378,8 +395,8 @@ class _Loop:
         self.s["env_steps"] += batch.env_steps
         return batch
 
-    def evaluate(self, alpha: np.ndarray) -> float:
-        n = self.cfg.eval_episodes
+    def evaluate(self, alpha: np.ndarray, episodes: int | None = None) -> float:
+        n = self.cfg.eval_episodes if episodes is None else episodes
         batch = self.simulate(np.tile(alpha, (n, 1)), self.seeds(n),
                               deterministic=self.cfg.eval_deterministic)
         self.s["evaluations"] += 1
@@ -497,9 +514,34 @@ class _Loop:
                                                     "threshold": self.cfg.target_success}
         s["phase_record"]["check_success_rate"] = rate
         if reaches(rate, self.cfg.target_success):
-            s["phase_record"]["skipped"] = True
-            self.close_phase(final_success_rate=rate)
-            s["stage"] = "done"
+            self.final_reached(rate)
+        else:
+            s["stage"] = "final_train"
+        self.commit(record)
+
+    def final_reached(self, rate: float) -> None:
+        """An evaluation on F(1) reached target_success: confirm it, or finish."""
+        if self.cfg.final_confirm_episodes:
+            self.s["stage"] = "final_confirm"
+        else:
+            self.finish(rate)
+
+    def finish(self, rate: float) -> None:
+        s = self.s
+        if s["e"] == 0:
+            s["phase_record"]["skipped"] = True    # accepted with no training on F(1)
+        self.close_phase(final_success_rate=rate)
+        s["stage"] = "done"
+
+    def step_final_confirm(self) -> None:
+        cfg, s = self.cfg, self.s
+        n = cfg.final_confirm_episodes
+        rate = self.evaluate(s["target"], n)
+        s["phase_record"].setdefault("confirm_success_rates", []).append(rate)
+        record = self.base_record("final_confirm") | {"success_rate": rate, "episodes": n,
+                                                      "threshold": cfg.target_success}
+        if reaches(rate, cfg.target_success):
+            self.finish(rate)
         else:
             s["stage"] = "final_train"
         self.commit(record)
@@ -540,8 +582,7 @@ class _Loop:
             "sample_time": round(batch.wall_time, 4), "update_time": round(update_time, 4)}
         if rate is not None and reaches(rate, threshold):
             if final:
-                self.close_phase(final_success_rate=rate)
-                s["stage"] = "done"
+                self.final_reached(rate)
             else:
                 self.close_phase(success_rate=rate)
         self.commit(record)
@@ -580,6 +621,8 @@ class _Loop:
                     self.step_final_start()
             elif stage == "final_train":
                 self.step_train(final=True)
+            elif stage == "final_confirm":
+                self.step_final_confirm()
             else:
                 raise RuntimeError(f"corrupt loop state: unknown stage {stage!r}")
 
@@ -624,7 +667,9 @@ def fork(parent: str | Path, out: str | Path, *, log_std_shift: float = 0.0,
     """Branch the stopped run ``parent`` at its last checkpoint into the new folder ``out``,
     with ``changes`` to its settings (``eval_deterministic=False``, ``q=0.6``, ...): resuming
     ``out`` goes on from the parent's last step under the new settings, and the parent is only
-    read, so both can go on side by side.
+    read, so both can go on side by side. A finished parent's fork starts a new final phase
+    on F(1) (``final_start``: a fresh final check under the fork's settings, then training
+    until they are met); fork.json records it as ``stage`` done → final_start.
 
     The fork keeps the parent's history (metrics up to the checkpoint, every phase, the
     checkpoint), so its counts of episodes, iterations and run time include what the parent
@@ -675,8 +720,17 @@ def fork(parent: str | Path, out: str | Path, *, log_std_shift: float = 0.0,
 
     if log_std_shift != 0.0:
         changed["log_std_shift"] = (0.0, log_std_shift)
+    def reopen(state: dict[str, Any]) -> dict[str, Any]:
+        if state.get("stage") != "done":
+            raise ValueError(f"{src.path} has a result.json but its checkpoint is at stage "
+                             f"{state.get('stage')!r}, not 'done': the run folder was modified")
+        return {**state, "stage": "final_start"}
+
+    finished = (src.path / "result.json").is_file()
+    if finished:
+        changed["stage"] = ("done", "final_start")
     return src.branch(out, config, changed, base_pose_record(cfg.task, cfg.robot),
-                      quieter if log_std_shift != 0.0 else None)
+                      quieter if log_std_shift != 0.0 else None, reopen if finished else None)
 
 
 def run(config: TransferConfig, out_dir: str | Path | None = None, *, resume: bool = False,

@@ -310,9 +310,10 @@ def test_the_time_limit_ends_the_task_unless_bootstrapping_is_asked_for() -> Non
 def test_runs_from_before_a_setting_keep_their_old_behaviour() -> None:
     from herd_core.transfer import TransferConfig
 
-    assert not TransferConfig(expert="x").bootstrap_time_limit          # new runs
-    old = TransferConfig.from_json({"expert": "x"})                      # a file without it
-    assert old.bootstrap_time_limit
+    new = TransferConfig(expert="x")
+    assert not new.bootstrap_time_limit and new.final_confirm_episodes == 96
+    old = TransferConfig.from_json({"expert": "x"})                      # a file without them
+    assert old.bootstrap_time_limit and old.final_confirm_episodes == 0
     assert TransferConfig.changed_settings({"expert": "x"}, old.to_json(), ()) == []
-    assert TransferConfig.changed_settings(
-        {"expert": "x"}, TransferConfig(expert="x").to_json(), ()) == ["bootstrap_time_limit"]
+    assert sorted(TransferConfig.changed_settings({"expert": "x"}, new.to_json(), ())) == \
+        ["bootstrap_time_limit", "final_confirm_episodes"]

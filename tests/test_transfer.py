@@ -148,7 +148,11 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     metrics, phases = runs.metrics(), runs.phases()
     kinds = [m["kind"] for m in metrics]
     assert kinds[0] == "check"
-    assert "jacobian" in kinds and "train" in kinds and kinds[-1] in ("final_check", "final_train")
+    assert "jacobian" in kinds and "train" in kinds and kinds[-1] == "final_confirm"
+    # the end: an evaluation of 24 reached 0.8, then 96 fresh episodes confirmed it
+    assert metrics[-1]["episodes"] == 96 and metrics[-1]["success_rate"] >= 0.8
+    assert metrics[-2]["success_rate"] >= 0.8 and phases[-1]["final_success_rate"] == \
+        metrics[-1]["success_rate"] == res.success_rate
     skipped = [p for p in phases if p.get("skipped")]
     trained = [p for p in phases if p.get("J") is not None]
     assert skipped and trained, "both branches of line 5 were taken"
@@ -240,8 +244,12 @@ def test_flat_jacobian_samples_are_drawn_again(tmp_path, npz_expert, redraws):
     jacobians = [p for p in RunDir(tmp_path / "r").phases() if p.get("J") is not None]
     draws = [p.get("jacobian_draws", 1) for p in jacobians]
     assert [m.get("jacobian_draws", 1) for m in metrics if m["kind"] == "jacobian"] == draws
-    # every Jacobian step simulated its D+1 robots once per draw, evaluations 24 episodes
-    assert res.sim_episodes == 2 * res.train_iters + 24 * res.evaluations + (D + 1) * sum(draws)
+    # every Jacobian step simulated its D+1 robots once per draw, evaluations 24 episodes,
+    # the final confirmations 96
+    confirms = sum(m["kind"] == "final_confirm" for m in metrics)
+    assert confirms >= 1
+    assert res.sim_episodes == (2 * res.train_iters + 24 * (res.evaluations - confirms)
+                                + 96 * confirms + (D + 1) * sum(draws))
     flat = [p for p in jacobians if np.ptp(p["jacobian_rho"]) == 0]
     for p, n in zip(jacobians, draws, strict=True):
         J = np.array(p["J"])
@@ -1205,6 +1213,82 @@ def test_a_fork_with_another_reward_trains_on_it(tmp_path, npz_expert):
     assert not (tmp_path / "g").exists()
 
 
+class ScriptedFinalSampler(FakeSampler):
+    """FakeSampler whose evaluations on F(1) succeed as scripted: one rate per evaluation
+    (24 or 96 episodes of the mean policy), in order; training batches as FakeSampler's."""
+
+    def __init__(self, rates: list[float]) -> None:
+        super().__init__()
+        self.rates = list(rates)
+
+    def sample(self, policy, alphas, seeds, deterministic=False, reward="sparse", *, horizon=200):
+        batch = super().sample(policy, alphas, seeds, deterministic, reward, horizon=horizon)
+        if deterministic and np.all(alphas == 1.0) and self.rates:
+            wins = round(self.rates.pop(0) * len(batch.paths))
+            for i, p in enumerate(batch.paths):
+                p.success[:] = False
+                p.success[:26] = i < wins
+        return batch
+
+
+@pytest.mark.parametrize("confirm", [0, 96])
+def test_the_end_on_the_target_is_confirmed_on_fresh_episodes(tmp_path, npz_expert, confirm):
+    # final check 0.5; training evaluations 0.5, 0.875 (passes); the confirmation then finds
+    # 0.75 of 96, so training goes on; 0.5, 0.833 (passes), confirmed with 0.802 = 77 of 96
+    rates = [0.5, 0.5, 0.875, 0.75, 0.5, 20 / 24, 77 / 96]
+    cfg = _fake_cfg(npz_expert, method="scratch", eval_every=1, final_confirm_episodes=confirm,
+                    eval_on_batch_success=False)
+    fake = ScriptedFinalSampler(rates[1:])     # scratch has no final check
+    res = run(cfg, tmp_path / "r", sampler_factory=lambda c: fake)
+    metrics = RunDir(tmp_path / "r").metrics()
+    kinds = [m["kind"] for m in metrics]
+    final = RunDir(tmp_path / "r").phases()[-1]
+    if confirm == 0:      # the first evaluation that reaches 0.8 ends the run, as before
+        assert kinds == ["final_train"] * 2 and res.success_rate == 0.875
+        assert "confirm_success_rates" not in final
+        return
+    assert kinds == ["final_train"] * 2 + ["final_confirm"] + ["final_train"] * 2 + \
+        ["final_confirm"]
+    assert [m["success_rate"] for m in metrics] == rates[1:]
+    assert [m.get("episodes") for m in metrics if m["kind"] == "final_confirm"] == [96, 96]
+    assert res.status == "done" and res.train_iters == 4 and res.evaluations == 6
+    assert res.sim_episodes == fake.episodes == 4 * 2 + 4 * 24 + 2 * 96
+    assert final["confirm_success_rates"] == [0.75, 77 / 96]
+    assert final["final_success_rate"] == res.success_rate == 77 / 96
+    assert json.loads((tmp_path / "r" / "result.json").read_text())["success_rate"] == 77 / 96
+    assert "= 77 of 96" in format_status(run_status(tmp_path / "r"))
+    assert "final_confirm, 96 deterministic episodes; target_success = 0.8" in \
+        format_status(run_status(tmp_path / "r"))
+
+
+def test_a_fork_of_a_finished_run_holds_it_to_the_forks_end_criterion(tmp_path, npz_expert,
+                                                                      capsys):
+
+    cfg = _fake_cfg(npz_expert, method="scratch", eval_every=1, final_confirm_episodes=0,
+                    eval_on_batch_success=False)
+    parent = run(cfg, tmp_path / "p", sampler_factory=lambda c: ScriptedFinalSampler([0.875]))
+    assert parent.status == "done" and parent.train_iters == 1
+    before = {f: (tmp_path / "p" / f).read_bytes() for f in ("result.json", "metrics.jsonl")}
+    assert cli_main(["fork", str(tmp_path / "p"), "--out", str(tmp_path / "c"),
+                     "--final-confirm-episodes", "96"]) == 0
+    out = capsys.readouterr().out
+    assert "final_confirm_episodes 0 → 96" in out and "stage done → final_start" in out
+    assert not (tmp_path / "c" / "result.json").exists()
+    assert run_status(tmp_path / "c").state == "stopped"
+    # a new final phase: its check (scratch has none, so training) under the fork's settings
+    fake = ScriptedFinalSampler([0.75, 0.875, 0.875])
+    res = run(cfg.replace(final_confirm_episodes=96), tmp_path / "c", resume=True,
+              sampler_factory=lambda c: fake)
+    mine = RunDir(tmp_path / "c").metrics()[len(RunDir(tmp_path / "p").metrics()):]
+    assert [m["kind"] for m in mine] == ["final_train", "final_train", "final_confirm"]
+    assert [m["success_rate"] for m in mine] == [0.75, 0.875, 0.875]
+    phases = RunDir(tmp_path / "c").phases()
+    assert [p["phase"] for p in phases] == [0, 1] and phases[1]["confirm_success_rates"] == [0.875]
+    assert res.status == "done" and res.train_iters == parent.train_iters + 2 and res.phases == 2
+    assert res.sim_episodes == parent.sim_episodes + 2 * (2 + 24) + 96
+    assert {f: (tmp_path / "p" / f).read_bytes() for f in before} == before   # parent untouched
+
+
 def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     from herd_core.transfer import fork
 
@@ -1222,6 +1306,8 @@ def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
         (dict(parent=tmp_path / "p", out=tmp_path / "a", n_perturbations=39), ValueError,
          "n_perturbations = 39 < D = 40"),
         (dict(parent=tmp_path / "p", out=tmp_path / "a", colour=1), ValueError, "unknown settings"),
+        (dict(parent=tmp_path / "p", out=tmp_path / "a", final_confirm_episodes=-1), ValueError,
+         "final_confirm_episodes must be >= 0"),
         (dict(parent=tmp_path / "new", out=tmp_path / "a"), ValueError, "no checkpoint yet"),
         (dict(parent=tmp_path / "nothing", out=tmp_path / "a"), FileNotFoundError, "no config.json"),
     ]
