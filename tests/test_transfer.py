@@ -1012,14 +1012,16 @@ def test_a_fork_goes_on_from_the_parents_checkpoint_under_its_new_settings(tmp_p
     assert (f"forked from {parent.path.resolve()} at step {info['step']:,} (phase "
             f"{info['phase']}, 5 iterations): eval_deterministic True → False, q 0.667 → 0.5"
             in text)
-    assert "24 stochastic episodes; q = 0.5" in text
+    # (its last evaluation is on F(1), which passes at target_success rather than q)
+    assert "(final_train, 24 stochastic episodes; target_success = 0.8)" in text
     st = run_status(tmp_path / "same")
-    assert "24 deterministic episodes; q = 0.667" in format_status(st)
+    assert "(final_train, 24 deterministic episodes; target_success = 0.8)" in format_status(st)
     assert run_status(parent.path).fork is None
     # a fork of the fork, before it steps: its last evaluation is still the grandparent's
     grand = fork(tmp_path / "stoch", tmp_path / "grand", q=0.6)
     assert grand.fork_info()["parent_fork"]["changed"]["q"] == [0.667, 0.5]   # type: ignore[index]
-    assert "24 stochastic episodes; q = 0.5" in format_status(run_status(grand.path))
+    assert "(final_train, 24 stochastic episodes; target_success = 0.8)" in \
+        format_status(run_status(grand.path))
     # a fork of a fork that has not stepped: its last evaluation is the first run's
     early = fork(fork(parent.path, tmp_path / "mid", q=0.5).path, tmp_path / "early", q=0.6)
     assert "24 deterministic episodes; q = 0.667" in format_status(run_status(early.path))
