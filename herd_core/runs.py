@@ -148,8 +148,12 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def read_json(path: str | Path) -> Any:
+    """A JSON file's content; a corrupt file is a ValueError that names it."""
     with open(path, encoding="utf-8") as f:
-        return json.load(f)
+        try:
+            return json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e}); the file is damaged") from e
 
 
 # -- the run folder ---------------------------------------------------------------------------------

@@ -1291,6 +1291,22 @@ def test_a_fork_of_a_finished_run_holds_it_to_the_forks_end_criterion(tmp_path, 
     assert {f: (tmp_path / "p" / f).read_bytes() for f in before} == before   # parent untouched
 
 
+def test_a_damaged_checkpoint_is_named_before_anything_is_written(tmp_path, npz_expert):
+    from herd_core.transfer import fork
+
+    cfg = _fake_cfg(npz_expert, max_iters=3)
+    run(cfg, tmp_path / "p", sampler_factory=lambda c: FakeSampler())
+    (tmp_path / "p" / "checkpoint" / "state.json").write_text('{"stage": ')
+    before = (tmp_path / "p" / "metrics.jsonl").read_bytes()
+    with pytest.raises(ValueError, match=r"checkpoint/state.json: not valid JSON"):
+        fork(tmp_path / "p", tmp_path / "f", q=0.5)
+    with pytest.raises(ValueError, match=r"checkpoint/state.json: not valid JSON"):
+        run(cfg.replace(max_iters=4), tmp_path / "p", resume=True,
+            sampler_factory=lambda c: FakeSampler())
+    assert not (tmp_path / "f").exists() and not list(tmp_path.glob(".f.*"))
+    assert (tmp_path / "p" / "metrics.jsonl").read_bytes() == before
+
+
 def test_fork_refuses_bad_requests_before_writing(tmp_path, npz_expert, capsys):
     from herd_core.transfer import fork
 
