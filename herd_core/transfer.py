@@ -289,6 +289,42 @@ class SamplerLike(Protocol):
     def close(self) -> None: ...
 
 
+class _SamplerOnDemand:
+    """Starts the real sampler at the first episode asked of it.
+
+    Resuming a finished (or out-of-budget) run simulates nothing, so it should not pay for
+    starting worker processes (about 1.7 s) only to stop them again.
+    """
+
+    def __init__(self, make: Callable[[], SamplerLike], alpha_dim: int, obs_dim: int,
+                 act_dim: int) -> None:
+        self._make, self._sampler = make, None
+        self.alpha_dim, self.obs_dim, self.act_dim = alpha_dim, obs_dim, act_dim
+
+    @property
+    def started(self) -> bool:
+        return self._sampler is not None
+
+    def sample(self, policy: GaussianMLPPolicy, alphas: np.ndarray, seeds: np.ndarray,
+               deterministic: bool = False, reward: str = "sparse", *,
+               horizon: int = HORIZON) -> Batch:
+        if self._sampler is None:
+            sampler = self._make()
+            got = (sampler.alpha_dim, sampler.obs_dim, sampler.act_dim)
+            want = (self.alpha_dim, self.obs_dim, self.act_dim)
+            if got != want:
+                sampler.close()
+                raise ValueError(f"sampler has (D, obs, act) = {got}, the task and evolution "
+                                 f"space need {want}")
+            self._sampler = sampler
+        return self._sampler.sample(policy, alphas, seeds, deterministic, reward,
+                                    horizon=horizon)
+
+    def close(self) -> None:
+        if self._sampler is not None:
+            self._sampler.close()
+
+
 def load_policy(path: str | Path) -> GaussianMLPPolicy:
     """A herd ``.npz`` policy, or a DAPG pickle (restricted unpickler, no code runs)."""
     path = Path(path)
@@ -764,10 +800,10 @@ def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
     expert = None
     if checkpoint is None and cfg.method != "scratch":
         expert = load_policy(cfg.expert)   # type: ignore[arg-type]  (validate() ensured a path)
-    if expert is not None:
-        from herd_core.tasks import make_task
+    from herd_core.tasks import make_task
 
-        task = make_task(cfg.task)
+    task = make_task(cfg.task)
+    if expert is not None:
         if (expert.obs_dim, expert.act_dim) != (task.obs_dim, task.act_dim):
             raise ValueError(f"expert maps {expert.obs_dim} -> {expert.act_dim} but {cfg.task} "
                              f"needs {task.obs_dim} -> {task.act_dim}")
@@ -781,14 +817,14 @@ def _run(cfg: TransferConfig, out_dir: str | Path | None, resume: bool,
     if sampler_factory is None:
         from herd_core.sampler import Sampler
 
-        sampler: SamplerLike = Sampler(cfg.task, cfg.robot, workers=cfg.workers, seed=cfg.seed,
-                                       envs_per_worker=cfg.envs_per_worker,
-                                       ik_max_step=cfg.ik_max_step)
+        def start() -> SamplerLike:
+            return Sampler(cfg.task, cfg.robot, workers=cfg.workers, seed=cfg.seed,
+                           envs_per_worker=cfg.envs_per_worker, ik_max_step=cfg.ik_max_step)
     else:
-        sampler = sampler_factory(cfg)
+        def start() -> SamplerLike:
+            return sampler_factory(cfg)
+    sampler = _SamplerOnDemand(start, D, task.obs_dim, task.act_dim)
     try:
-        if sampler.alpha_dim != D:
-            raise ValueError(f"sampler has D = {sampler.alpha_dim}, evolution space D = {D}")
         loop = _Loop(cfg, sampler, run_dir, progress)
         if checkpoint is not None:
             state, policy, baseline = checkpoint

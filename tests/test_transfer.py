@@ -138,6 +138,22 @@ def test_errors_before_any_simulation(tmp_path, npz_expert):
         sampler_factory=lambda c: FakeSampler())
 
 
+def test_a_sampler_for_another_robot_is_refused_at_its_first_episode(npz_expert):
+    class OtherRobot(FakeSampler):
+        alpha_dim = D + 2
+
+    made: list[FakeSampler] = []
+
+    def factory(_cfg):
+        made.append(OtherRobot())
+        return made[-1]
+
+    with pytest.raises(ValueError, match=r"sampler has \(D, obs, act\) = \(42, 39, 28\), the task "
+                       r"and evolution space need \(40, 39, 28\)"):
+        run(_fake_cfg(npz_expert, max_iters=5), sampler_factory=factory)
+    assert len(made) == 1 and made[0].closed and made[0].episodes == 0
+
+
 # -- the algorithm, on the synthetic sampler ----------------------------------------------------
 def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     fake = FakeSampler()
@@ -176,9 +192,10 @@ def test_deps_follows_algorithm_1(tmp_path, npz_expert, capsys):
     result_json = (tmp_path / "r" / "result.json").read_bytes()
     assert json.loads(result_json)["status"] == "done"
     assert json.loads(result_json)["wall_time"] == pytest.approx(metrics[-1]["wall_time"], abs=5e-4)
-    # resuming a finished run changes nothing on disk, its run time included
+    # resuming a finished run changes nothing on disk, its run time included, and simulates
+    # nothing, so it starts no sampler
     again = run(_fake_cfg(npz_expert, max_iters=200), tmp_path / "r", resume=True,
-                sampler_factory=lambda c: FakeSampler())
+                sampler_factory=_refuse)
     assert again.wall_time == res.wall_time and again.sim_episodes == res.sim_episodes
     assert (tmp_path / "r" / "result.json").read_bytes() == result_json
     assert GaussianMLPPolicy.load(tmp_path / "r" / "policy.npz").obs_dim == OBS
