@@ -5,7 +5,8 @@ observation and action spaces are those of the original Adroit task for every α
 expert runs unchanged), with ``set_alpha`` switching the robot in place between or during
 episodes. Episodes are truncated after 200 steps. ``info["success"]`` is the per-step success
 flag of :mod:`herd_core.tasks`; the reward is the sparse one unless ``reward="dense"``.
-How actions reach the robot: :mod:`herd_core.control`.
+How actions reach the robot: :mod:`herd_core.control`. An env step runs compiled
+(:mod:`herd_core.step_kernel`); :meth:`HerdEnv.rollout` runs a policy's whole episode in one call.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
+from herd_core import step_kernel
 from herd_core.assembly.model import EvolvableModel
 from herd_core.assembly.source import SOURCE_ROBOT, SourceHandModel
 from herd_core.control import (
@@ -28,7 +30,9 @@ from herd_core.control import (
     EndEffectorController,
     check_ik_max_step,
 )
+from herd_core.step_kernel import StepContext
 from herd_core.tasks import FRAME_SKIP, HORIZON, make_task
+from herd_core.tasks.base import TaskKind, sparse_reward
 
 REWARDS = ("sparse", "dense")
 
@@ -76,7 +80,7 @@ class HerdEnv(gym.Env):
         self._np_random, _ = seeding.np_random(seed)
         self._steps = 0
         self._scene: dict[str, np.ndarray] = {}
-        self._arm_asked: np.ndarray | None = None
+        self._acted = False   # whether an action has been applied since the reset
         self._renderer = None
         if alpha is not None:
             self.set_alpha(alpha)
@@ -112,27 +116,54 @@ class HerdEnv(gym.Env):
         self._arm_bias = np.where(self._arm_servo, arm_bias, 1.0)   # divisor, 1 where no servo
         self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
         self.controller: EndEffectorController | None = None
-        if asm is None:   # the ADROIT hand alone: its arm joints are actuated as in gym
-            self._servo_act = np.zeros(0, dtype=int)
-            return
-        self._robot_jnt = np.array([jid(j) for j in asm.arm.joints])
-        self._robot_act = np.array([m.actuator(a).id for a in asm.arm.actuators])
-        self._servo_act = np.array([m.actuator(s.actuator).id for s in asm.gripper.servos if s.actuator])
-        self._servo_sign = np.array([s.close_sign for s in asm.gripper.servos if s.actuator])
-        self._forearm = m.body("forearm").id
-        # The arm command and observation are about the wrist, not the forearm: as arm_length
-        # closes the wrist offset (0.396 m at α = 0) the wrist would otherwise move 0.12 m
-        # toward the elbow at α = 0.3 for the same command; the robot makes up the difference.
-        self._wrist = m.body("wrist").id
-        self._wrist_source = np.array(self.space["arm_length"].binding("body", "wrist", "pos").source)
-        self._refresh_wrist_shift()
-        self.controller = EndEffectorController(
-            model=m, arm_kin=AdroitArmKinematics(self.task.arm_joints),
-            mount_home=asm.mount_home, mount_on_flange=asm.mount_on_flange,
-            flange_body=m.body(asm.arm.ee_body).id,
-            arm_dofs=np.array([m.jnt_dofadr[j] for j in self._robot_jnt]),
-            arm_qpos=np.array([m.jnt_qposadr[j] for j in self._robot_jnt]),
-            arm_joint_ids=self._robot_jnt, max_step=self._ik_max_step)
+        self._wrist_shift = np.zeros(3)
+        i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+        robot_act = servo_act = np.zeros(0, dtype=np.int64)
+        servo_sign = np.zeros(0)
+        if asm is not None:
+            robot_jnt = np.array([jid(j) for j in asm.arm.joints])
+            robot_act = i64([m.actuator(a).id for a in asm.arm.actuators])
+            servo_act = i64([m.actuator(s.actuator).id for s in asm.gripper.servos if s.actuator])
+            servo_sign = np.array([s.close_sign for s in asm.gripper.servos if s.actuator], float)
+            self._forearm = m.body("forearm").id
+            # The arm command and observation are about the wrist, not the forearm: as
+            # arm_length closes the wrist offset (0.396 m at α = 0) the wrist would otherwise
+            # move 0.12 m toward the elbow at α = 0.3 for the same command; the robot makes up
+            # the difference.
+            self._wrist = m.body("wrist").id
+            self._wrist_source = np.array(
+                self.space["arm_length"].binding("body", "wrist", "pos").source)
+            self._refresh_wrist_shift()
+            self.controller = EndEffectorController(
+                nv=m.nv, arm_kin=AdroitArmKinematics(self.task.arm_joints),
+                mount_home=asm.mount_home, mount_on_flange=asm.mount_on_flange,
+                flange_body=m.body(asm.arm.ee_body).id, forearm_body=self._forearm,
+                arm_dofs=np.array([m.jnt_dofadr[j] for j in robot_jnt]),
+                arm_qpos=np.array([m.jnt_qposadr[j] for j in robot_jnt]),
+                arm_joint_ids=robot_jnt, max_step=self._ik_max_step)
+        # With no robot the compiled controller is never called; its arrays only need types.
+        controller = self.controller.arrays if self.controller is not None else \
+            EndEffectorController(nv=m.nv, arm_kin=AdroitArmKinematics(()),
+                                  mount_home=(np.zeros(3), np.eye(3)),
+                                  mount_on_flange=(np.zeros(3), np.eye(3)), flange_body=0,
+                                  forearm_body=0, arm_dofs=np.zeros(0), arm_qpos=np.zeros(0),
+                                  arm_joint_ids=np.zeros(0)).arrays
+        d = self.data
+        self._ctx = StepContext(
+            model=m._address, data=d._address, nstep=FRAME_SKIP, qpos=d.qpos, qvel=d.qvel,
+            ctrl=d.ctrl, qfrc_bias=d.qfrc_bias, xpos=d.xpos, xmat=d.xmat, xquat=d.xquat,
+            site_xpos=d.site_xpos, sensordata=d.sensordata, jnt_range=m.jnt_range,
+            ctrlrange=m.actuator_ctrlrange, hand_qadr=i64(self._hand_qadr),
+            hand_act=i64(self._hand_act), act_mid=self._act_mid, act_rng=self._act_rng,
+            n_arm=n_arm, arm_dadr=i64(self._arm_dadr), arm_servo=self._arm_servo,
+            arm_gain=self._arm_gain, arm_bias=self._arm_bias,
+            arm_source_range=np.ascontiguousarray(self._arm_source_range),
+            arm_joints=i64(self._adroit_arm_jnt), has_robot=asm is not None,
+            controller=controller, robot_act=robot_act, servo_act=servo_act,
+            servo_sign=servo_sign, grasp_idx=i64(self._grasp_idx),
+            wrist_shift=self._wrist_shift, arm_asked=np.zeros(n_arm),
+            task_kind=int(self.task.kind), task_ids=i64(getattr(self.task, "ids", ())))
+        self._robot_act = robot_act
 
     @property
     def ik_max_step(self) -> float:
@@ -178,7 +209,7 @@ class HerdEnv(gym.Env):
     def _refresh_wrist_shift(self) -> None:
         # How far the wrist has moved along the forearm from the source robot's place; it
         # changes only with α, so it is computed here and not per step.
-        self._wrist_shift = self._wrist_source - self.model.body_pos[self._wrist]
+        self._wrist_shift[:] = self._wrist_source - self.model.body_pos[self._wrist]
 
     # -- gym API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -196,7 +227,7 @@ class HerdEnv(gym.Env):
             self._set_start(options["start"])
         mujoco.mj_forward(self.model, self.data)
         self._steps = 0
-        self._arm_asked = None
+        self._acted = False
         return self._observe(), {"scene": {k: v.copy() for k, v in self._scene.items()}}
 
     def hand_qpos(self) -> np.ndarray:
@@ -209,9 +240,10 @@ class HerdEnv(gym.Env):
 
     def _arm_rest(self, ctrl: np.ndarray, load: np.ndarray) -> np.ndarray:
         """Where the source robot's arm servos come to rest under ``load``, in its ranges."""
-        src = self._arm_source_range
-        q = np.where(self._arm_servo, (load - self._arm_gain * ctrl) / self._arm_bias, ctrl)
-        return np.minimum(np.maximum(q, src[:, 0]), src[:, 1])
+        out = np.empty(len(self.task.arm_joints))
+        step_kernel.arm_rest(self._ctx, np.ascontiguousarray(ctrl, dtype=np.float64),
+                             np.ascontiguousarray(load, dtype=np.float64), out)
+        return out
 
     def arm_tracking(self) -> ArmTracking:
         """What the last action asked of the ADROIT arm and where the robot has the wrist now
@@ -220,13 +252,11 @@ class HerdEnv(gym.Env):
         if self.controller is None:
             raise ValueError("the ADROIT hand alone has no robot arm to track its arm command; "
                              "read its arm joints with hand_qpos()")
-        if self._arm_asked is None:
+        if not self._acted:
             raise ValueError("no action has been applied since the last reset")
         src = self._arm_source_range
-        asked = self._arm_asked.copy()
-        return ArmTracking(asked=asked,
-                           reached=self.controller.effective_arm_q(self.data, self._forearm,
-                                                                   self._wrist_shift),
+        asked = self._ctx.arm_asked.copy()
+        return ArmTracking(asked=asked, reached=step_kernel.hand_q(self._ctx)[self._arm_slice],
                            at_limit=(asked <= src[:, 0]) | (asked >= src[:, 1]))
 
     def action_for_targets(self, q: np.ndarray) -> np.ndarray:
@@ -273,44 +303,61 @@ class HerdEnv(gym.Env):
         set_object(m, d, values["object_pose"], values["object_vel"])
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        a = np.ascontiguousarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (self.task.act_dim,):
             raise ValueError(f"action must have {self.task.act_dim} entries, got {a.shape}")
-        a = np.minimum(np.maximum(a, -1.0), 1.0)
-        self._apply_action(a)
-        mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
+        if self.task.kind == TaskKind.PYTHON:
+            step_kernel.act_and_simulate(self._ctx, a)
+            result = self.task.evaluate(self.model, self.data)
+            success, dense = bool(result.success), float(result.dense)
+            obs = self._observe()
+        else:
+            obs = np.empty(self.task.obs_dim)
+            success, dense = step_kernel.step(self._ctx, a, obs)
+        self._acted = True
         self._steps += 1
-        result = self.task.evaluate(self.model, self.data)
-        reward = result.sparse if self.reward_type == "sparse" else result.dense
+        sparse = sparse_reward(success)
         truncated = self._steps >= HORIZON
-        info = {"success": bool(result.success), "sparse_reward": result.sparse,
-                "dense_reward": result.dense}
-        return self._observe(), float(reward), False, truncated, info
+        info = {"success": bool(success), "sparse_reward": sparse, "dense_reward": float(dense)}
+        return obs, float(sparse if self.reward_type == "sparse" else dense), False, truncated, info
 
-    def _apply_action(self, a: np.ndarray) -> None:
-        m, d = self.model, self.data
-        q_cmd = self._act_mid + a * self._act_rng
-        d.ctrl[self._hand_act] = q_cmd     # MuJoCo clamps to each joint's current ctrlrange
-        if self.controller is None:
-            return
-        arm_cmd = self._arm_rest(q_cmd[self._arm_slice], d.qfrc_bias[self._arm_dadr])
-        self._arm_asked = arm_cmd
-        arm_rng = m.jnt_range[self._adroit_arm_jnt]
-        arm_servo = np.minimum(np.maximum(arm_cmd, arm_rng[:, 0]), arm_rng[:, 1])
-        d.ctrl[self._robot_act] = self.controller.joint_targets(
-            d, arm_cmd, arm_servo, m.jnt_range[self._robot_jnt], self._wrist_shift)
-        if self._servo_act.size:
-            grasp = float(a[self._grasp_idx].sum()) / self._grasp_idx.size
-            rng = m.actuator_ctrlrange[self._servo_act]
-            lo, hi = rng[:, 0], rng[:, 1]
-            d.ctrl[self._servo_act] = 0.5 * (lo + hi) + self._servo_sign * grasp * (0.5 * (hi - lo))
+    def rollout(self, policy, noise: np.ndarray | None, steps: int) -> dict[str, np.ndarray]:
+        """Run ``policy`` from the current state for ``steps`` env steps (at most to the
+        horizon) in one compiled call: the episode :meth:`step` would give with
+        ``policy.act(obs, rng=...)``, whose normal draws are the rows of ``noise`` (None: the
+        mean actions). Returns per step ``obs`` (acted on), ``act`` (before clipping),
+        ``success``, ``dense``, and ``last_obs``. Tasks of kind PYTHON have no compiled
+        episode: ValueError."""
+        if self.task.kind == TaskKind.PYTHON:
+            raise ValueError(f"task {self.task.name!r} has no compiled episode; use step()")
+        steps = max(0, min(int(steps), HORIZON - self._steps))
+        stochastic = noise is not None
+        noise = np.ascontiguousarray(noise if stochastic else np.zeros((steps, self.task.act_dim)),
+                                     dtype=np.float64)
+        if noise.shape[0] < steps or noise.shape[1:] != (self.task.act_dim,):
+            raise ValueError(f"noise must be ({steps}, {self.task.act_dim}), got {noise.shape}")
+        out = {"obs": np.empty((steps, self.task.obs_dim)),
+               "act": np.empty((steps, self.task.act_dim)),
+               "success": np.zeros(steps, dtype=np.bool_), "dense": np.empty(steps),
+               "last_obs": np.empty(self.task.obs_dim)}
+        obs0 = self._observe()
+        weights, biases, in_shift, in_scale, out_shift, out_scale = policy.compiled_args()
+        step_kernel.run_policy(self._ctx, obs0, weights, biases, in_shift, in_scale, out_shift,
+                               out_scale, np.exp(policy.log_std), noise, stochastic, out["obs"],
+                               out["act"], out["success"], out["dense"], out["last_obs"])
+        if steps:
+            self._acted = True
+        else:
+            out["last_obs"][:] = obs0
+        self._steps += steps
+        return out
 
     def _observe(self) -> np.ndarray:
-        hand_q = self.data.qpos[self._hand_qadr].copy()
-        if self.controller is not None:
-            hand_q[self._arm_slice] = self.controller.effective_arm_q(
-                self.data, self._forearm, self._wrist_shift)
-        return self.task.observe(self.model, self.data, hand_q)
+        if self.task.kind == TaskKind.PYTHON:
+            return self.task.observe(self.model, self.data, step_kernel.hand_q(self._ctx))
+        out = np.empty(self.task.obs_dim)
+        step_kernel.observe(self._ctx, out)
+        return out
 
     def render(self):
         if self.render_mode != "rgb_array":

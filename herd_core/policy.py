@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from herd_core.control import compiled
+
 _EPS = 1e-8
 FORMAT = "herd-gaussian-mlp-v1"
 
@@ -38,8 +40,8 @@ class GaussianMLPPolicy:
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.weights = [np.asarray(w, dtype=np.float64) for w in self.weights]
-        self.biases = [np.asarray(b, dtype=np.float64) for b in self.biases]
+        self.weights = [np.ascontiguousarray(w, dtype=np.float64) for w in self.weights]
+        self.biases = [np.ascontiguousarray(b, dtype=np.float64) for b in self.biases]
         for name in ("log_std", "in_shift", "in_scale", "out_shift", "out_scale"):
             setattr(self, name, np.asarray(getattr(self, name), dtype=np.float64).reshape(-1))
         if len(self.weights) != len(self.biases) or not self.weights:
@@ -78,25 +80,32 @@ class GaussianMLPPolicy:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"policy expects observations of size {self.obs_dim}, got {obs.shape[-1]}")
-        return self._forward(obs, rowwise=False)
+        return self._forward(obs)
 
     def mean_rowwise(self, obs: np.ndarray) -> np.ndarray:
         """``mean`` for a (B, obs_dim) batch, every row rounded as if it were alone.
 
-        Each layer is an elementwise product and a sum over the last (contiguous) axis, which
-        numpy reduces with the same pairwise summation for every row whatever B is; a BLAS gemm
-        does not promise that. Agrees with ``mean`` to rounding (~1e-15). The sampler and
-        ``act`` use it, so an episode is the same bits in a batch of any size or alone."""
+        Each row goes through the compiled :func:`mean_row`, the forward pass the sampler's
+        episodes run (:func:`herd_core.step_kernel.run_policy`); a BLAS gemm may round a row
+        differently depending on the batch size and the row's position. Agrees with ``mean``
+        to rounding (~1e-15). ``act`` uses it, so an episode is the same bits however it runs."""
         obs = np.asarray(obs, dtype=np.float64)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"mean_rowwise takes a (B, {self.obs_dim}) batch, got shape {obs.shape}")
-        return self._forward(obs, rowwise=True)
+        args = self.compiled_args()
+        return np.array([mean_row(*args, np.ascontiguousarray(row)) for row in obs]).reshape(
+            obs.shape[0], self.act_dim)
 
-    def _forward(self, obs: np.ndarray, *, rowwise: bool) -> np.ndarray:
+    def compiled_args(self) -> tuple[tuple, tuple, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The parameters as :func:`mean_row` takes them (before the observation)."""
+        return (tuple(self.weights), tuple(self.biases), self.in_shift, self.in_scale,
+                self.out_shift, self.out_scale)
+
+    def _forward(self, obs: np.ndarray) -> np.ndarray:
         h = (obs - self.in_shift) / (self.in_scale + _EPS)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = (np.sum(h[:, None, :] * w[None, :, :], axis=2) if rowwise else h @ w.T) + b
+            h = h @ w.T + b
             if i < last:
                 h = np.tanh(h)
         return h * self.out_scale + self.out_shift
@@ -179,3 +188,21 @@ class GaussianMLPPolicy:
             if isinstance(e, ValueError) and str(e).startswith(str(path)):
                 raise
             raise ValueError(f"{path}: not a readable herd policy file ({e})") from e
+
+
+@compiled
+def mean_row(weights, biases, in_shift, in_scale, out_shift, out_scale, x):
+    """The mean action of one observation ``x``: each output a sequential sum, so a row's
+    bits never depend on what else is computed with it."""
+    h = (x - in_shift) / (in_scale + _EPS)
+    last = len(weights) - 1
+    for i in range(len(weights)):
+        w, b = weights[i], biases[i]
+        y = np.empty(w.shape[0])
+        for j in range(w.shape[0]):
+            s = 0.0
+            for k in range(w.shape[1]):
+                s += w[j, k] * h[k]
+            y[j] = s + b[j]
+        h = np.tanh(y) if i < last else y
+    return h * out_scale + out_shift

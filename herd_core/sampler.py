@@ -2,11 +2,13 @@
 
 ``Sampler(task, robot, workers, seed)`` keeps ``workers`` persistent processes alive for its
 lifetime, each owning ``envs_per_worker`` environments and receiving a numpy copy of the policy
-with every request. :meth:`Sampler.sample` splits N episodes into contiguous chunks, one per
-worker; a worker runs its chunk as whole 200-step trajectories, ``envs_per_worker`` episodes
-in lockstep so that the policy is evaluated once per env step for all of them, and sends back
-the finished paths. Independent worker processes beat one process stepping a 2-thread
-``mujoco.batch`` and beat lockstep IPC (shared/reference/performance.md §2, §6).
+with every request. :meth:`Sampler.sample` deals N episodes out to the workers; a worker runs
+each of its episodes whole in one compiled call (:meth:`HerdEnv.rollout`, policy, controller,
+physics, reward and observation in :mod:`herd_core.step_kernel`) and sends back the finished
+paths. A task whose reward is computed in Python (YCB) runs ``envs_per_worker`` episodes in
+lockstep instead, the policy evaluated once per env step for all of them. Independent worker
+processes beat one process stepping a 2-thread ``mujoco.batch`` and beat lockstep IPC
+(shared/reference/performance.md §2, §6).
 ``workers=0`` runs the same code in the calling process: the reference for tests.
 
 Determinism. Episode i depends only on (its α, ``seeds[i]``, its noise seed, the policy):
@@ -15,9 +17,12 @@ Determinism. Episode i depends only on (its α, ``seeds[i]``, its noise seed, th
 * stochastic actions draw from ``np.random.default_rng(noise_seeds[i])``, by default
   ``default_rng([sampler.seed, seeds[i]])``: a stream of its own, not the scene's (gymnasium
   seeds the scene with the same integer, and two streams from one seed would be correlated);
-* the policy mean is computed row by row (``GaussianMLPPolicy.mean_rowwise``): a BLAS matrix product
-  may round a row differently depending on the batch size and the row's position, and those
-  differ with the number of workers.
+* the policy mean is computed row by row (the compiled ``herd_core.policy.mean_row``, which
+  ``GaussianMLPPolicy.mean_rowwise`` and ``act`` also run): a BLAS matrix product may round a
+  row differently depending on the batch size and the row's position, and those differ with
+  the number of workers;
+* episode i's normal draws are ``default_rng(noise_seeds[i]).standard_normal((horizon,
+  act_dim))``, row t for step t: the same numbers as one ``standard_normal(act_dim)`` per step.
 
 So the same call returns bit-identical paths for any ``workers`` and ``envs_per_worker``
 (``tests/test_sampler.py``). Pass ``noise_seeds = [[s, i] for i in range(n)]`` with
@@ -28,7 +33,7 @@ a worker that dies is reported the same way and the sampler refuses further use.
 ignore SIGINT (the parent shuts them down) and exit on their own when the parent's end of the
 pipe closes, so a killed parent (kill -9) leaves no process behind.
 
-No torch here: the workers import numpy, mujoco and the environment only.
+No torch here: the workers import numpy, numba, mujoco and the environment only.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ import numpy as np
 from herd_core.control import DEFAULT_IK_MAX_STEP, check_ik_max_step
 from herd_core.policy import GaussianMLPPolicy
 from herd_core.tasks import HORIZON, episode_success
+from herd_core.tasks.base import TaskKind, sparse_reward
 
 REWARDS = ("sparse", "dense")
 BACKENDS = ("process", "ray")
@@ -142,49 +148,85 @@ class _Request:
     starts: tuple | None = None   # per episode: a start-state dict (HerdEnv.reset) or None
 
 
+def _start_episode(env, req: _Request, i: int) -> np.ndarray:
+    """Put ``env`` at the start of episode i; returns its first observation."""
+    # Reset, switch robot, reset again: set_alpha's mj_setConst reads whatever scene (door
+    # position, ...) the model holds, so writing episode i's scene first makes its derived
+    # constants, hence the whole episode, independent of what this env ran before (otherwise
+    # ~1e-16 differences, which chaotic contacts amplify).
+    seed = int(req.seeds[i])
+    env.reset(seed=seed)
+    env.set_alpha(req.alphas[i])
+    start = req.starts[i] if req.starts is not None else None
+    obs, _ = env.reset(seed=seed, options={"start": start} if start is not None else None)
+    return obs
+
+
+def _trajectory(req: _Request, i: int, obs, act, success, dense, last_obs,
+                terminated: bool) -> Trajectory:
+    success = np.asarray(success, dtype=bool)
+    sparse = np.where(success, sparse_reward(True), sparse_reward(False))
+    dense = np.asarray(dense, dtype=np.float64)
+    return Trajectory(
+        obs=np.asarray(obs, dtype=np.float64).reshape(-1, req.policy.obs_dim),
+        act=np.asarray(act, dtype=np.float64).reshape(-1, req.policy.act_dim),
+        rewards=sparse if req.reward == "sparse" else dense, sparse_rewards=sparse,
+        dense_rewards=dense, success=success, last_obs=np.asarray(last_obs, dtype=np.float64),
+        terminated=terminated, alpha=np.array(req.alphas[i], dtype=np.float64),
+        seed=int(req.seeds[i]))
+
+
+def _noise(req: _Request, i: int, steps: int, act_dim: int) -> np.ndarray | None:
+    """Episode i's normal draws, one row per step (the same stream as one draw per step)."""
+    if req.deterministic:
+        return None
+    return np.random.default_rng(list(req.noise_seeds[i])).standard_normal((steps, act_dim))
+
+
 def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
-    """Run the request's episodes, ``len(envs)`` at a time in lockstep (batched policy)."""
+    """Run the request's episodes: whole in one compiled call each (:meth:`HerdEnv.rollout`),
+    or, for a task whose reward is computed in Python, ``len(envs)`` at a time in lockstep
+    with the policy evaluated once per env step for all of them."""
+    if envs[0].task.kind != TaskKind.PYTHON:
+        env, out = envs[0], []
+        for i in range(req.alphas.shape[0]):
+            _start_episode(env, req, i)
+            r = env.rollout(req.policy, _noise(req, i, req.horizon, req.policy.act_dim),
+                            req.horizon)
+            out.append(_trajectory(req, i, r["obs"], r["act"], r["success"], r["dense"],
+                                   r["last_obs"], terminated=False))
+        return out
+    return _run_lockstep(envs, req)
+
+
+def _run_lockstep(envs: Sequence, req: _Request) -> list[Trajectory]:
     policy = req.policy
     std = np.exp(policy.log_std)
     n = req.alphas.shape[0]
     out: list[Trajectory] = []
-    for start in range(0, n, len(envs)):
-        idx = list(range(start, min(start + len(envs), n)))
+    for first in range(0, n, len(envs)):
+        idx = list(range(first, min(first + len(envs), n)))
         group = envs[:len(idx)]
-        obs = []
-        for env, i in zip(group, idx, strict=True):
-            # Reset, switch robot, reset again: set_alpha's mj_setConst reads whatever scene
-            # (door position, ...) the model holds, so writing episode i's scene first makes
-            # its derived constants, hence the whole episode, independent of what this env
-            # ran before (otherwise ~1e-16 differences, which chaotic contacts amplify).
-            seed = int(req.seeds[i])
-            env.reset(seed=seed)
-            env.set_alpha(req.alphas[i])
-            start = req.starts[i] if req.starts is not None else None
-            o, _ = env.reset(seed=seed, options={"start": start} if start is not None else None)
-            obs.append(o)
-        rngs = [None if req.deterministic else np.random.default_rng(list(req.noise_seeds[i]))
-                for i in idx]
+        obs = [_start_episode(env, req, i) for env, i in zip(group, idx, strict=True)]
+        noise = [_noise(req, i, req.horizon, policy.act_dim) for i in idx]
         rec: list[dict[str, list]] = [
-            {"obs": [], "act": [], "rew": [], "sparse": [], "dense": [], "succ": []} for _ in idx]
+            {"obs": [], "act": [], "dense": [], "succ": []} for _ in idx]
         done = [False] * len(idx)
         terminated = [False] * len(idx)
-        for _t in range(req.horizon):
+        for t in range(req.horizon):
             active = [j for j in range(len(idx)) if not done[j]]
             if not active:
                 break
             mean = policy.mean_rowwise(np.stack([obs[j] for j in active]))
             for row, j in enumerate(active):
                 a = mean[row]
-                rng = rngs[j]
-                if rng is not None:
-                    # same formula as GaussianMLPPolicy.act: mean + std * N(0, 1)
-                    a = a + std * rng.standard_normal(a.shape)
+                z = noise[j]
+                if z is not None:
+                    a = a + std * z[t]   # GaussianMLPPolicy.act: mean + std * N(0, 1)
                 o2, _, term, trunc, info = group[j].step(a)
                 r = rec[j]
                 r["obs"].append(obs[j])
                 r["act"].append(a)
-                r["sparse"].append(info["sparse_reward"])
                 r["dense"].append(info["dense_reward"])
                 r["succ"].append(info["success"])
                 obs[j] = o2
@@ -192,22 +234,17 @@ def _run_episodes(envs: Sequence, req: _Request) -> list[Trajectory]:
                     done[j], terminated[j] = True, bool(term)
         for j, i in enumerate(idx):
             r = rec[j]
-            sparse = np.asarray(r["sparse"], dtype=np.float64)
-            dense = np.asarray(r["dense"], dtype=np.float64)
-            out.append(Trajectory(
-                obs=np.asarray(r["obs"], dtype=np.float64),
-                act=np.asarray(r["act"], dtype=np.float64),
-                rewards=sparse if req.reward == "sparse" else dense,
-                sparse_rewards=sparse, dense_rewards=dense,
-                success=np.asarray(r["succ"], dtype=bool),
-                last_obs=np.asarray(obs[j], dtype=np.float64), terminated=terminated[j],
-                alpha=np.array(req.alphas[i], dtype=np.float64), seed=int(req.seeds[i])))
+            out.append(_trajectory(req, i, r["obs"], r["act"], r["succ"], r["dense"], obs[j],
+                                   terminated[j]))
     return out
 
 
 def _make_envs(task: str, robot: str, count: int, seed: int, ik_max_step: float) -> list:
     from herd_core.env import make_env  # here, so importing this module stays cheap
+    from herd_core.tasks import make_task
 
+    if make_task(task).kind != TaskKind.PYTHON:
+        count = 1   # its episodes run whole, one at a time (_run_episodes)
     return [make_env(task, robot, seed=seed + k, ik_max_step=ik_max_step) for k in range(count)]
 
 

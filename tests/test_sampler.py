@@ -121,12 +121,15 @@ def test_each_episode_runs_on_its_own_robot(policy, local):
         np.testing.assert_array_equal(b.paths[i].alpha, alphas[i])
     # same scene seed, different robots: different trajectories
     assert not np.array_equal(b.paths[0].obs, b.paths[1].obs)
-    # the model really changed: the local env that ran episode 2 (slot 2) holds F(alphas[2])
-    np.testing.assert_array_equal(local._envs[2].alpha, alphas[2])
+    # the model really changed: the local env, which ran the episodes one after the other
+    # (compiled, whole), holds F(alphas[2]) and not the F(0) of episode 1
+    (env,) = local._envs
+    np.testing.assert_array_equal(env.alpha, alphas[2])
     ref = make_env(TASK, ROBOT, alpha=alphas[2])
     for field in ("geom_size", "jnt_range"):
-        assert np.array_equal(getattr(local._envs[2].model, field), getattr(ref.model, field))
-    assert not np.array_equal(local._envs[1].model.geom_size, ref.model.geom_size)
+        assert np.array_equal(getattr(env.model, field), getattr(ref.model, field))
+    assert not np.array_equal(make_env(TASK, ROBOT, alpha=alphas[1]).model.geom_size,
+                              ref.model.geom_size)
 
 
 def test_bad_inputs_rejected_before_simulating(policy, local):

@@ -18,11 +18,15 @@ is kept for the from-scratch baseline.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from enum import IntEnum
 
 import mujoco
 import numpy as np
+
+from herd_core.control import compiled
 
 HORIZON = 200
 SUCCESS_STEPS = 25
@@ -44,6 +48,15 @@ def episode_success(success_flags: np.ndarray) -> bool | np.ndarray:
     return np.sum(success_flags, axis=-1) > SUCCESS_STEPS
 
 
+@compiled
+def distance3(a: np.ndarray, b: np.ndarray) -> float:
+    """‖a - b‖ of two points, in compiled observations and rewards."""
+    s = 0.0
+    for i in range(3):
+        s += (a[i] - b[i]) ** 2
+    return math.sqrt(s)
+
+
 def sparse_reward(success: bool) -> float:
     return 10.0 if success else -0.1
 
@@ -53,6 +66,16 @@ def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
     if i < 0:
         raise KeyError(f"model has no {kind.name.removeprefix('mjOBJ_').lower()} named {name!r}")
     return i
+
+
+class TaskKind(IntEnum):
+    """Which compiled observation and reward a task has (:mod:`herd_core.step_kernel`);
+    ``PYTHON``: none, its methods run in Python after the compiled physics."""
+
+    PYTHON = 0
+    DOOR = 1
+    HAMMER = 2
+    RELOCATE = 3
 
 
 @dataclass
@@ -69,6 +92,8 @@ class Task(ABC):
     xml: str                      # gymnasium-robotics scene file
     arm_joints: tuple[str, ...]   # the ADROIT arm joints present in this scene (gym order)
     obs_dim: int
+    kind: TaskKind = TaskKind.PYTHON
+    ids: np.ndarray               # what the compiled observation and reward read (bound ids)
 
     @property
     def hand_joints(self) -> tuple[str, ...]:

@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
-from herd_core.tasks.base import StepResult, Task, sparse_reward
+from herd_core import mujoco_c
+from herd_core.control import compiled
+from herd_core.tasks.base import StepResult, Task, TaskKind, distance3, sparse_reward
 
 NAIL_TOLERANCE = 0.01  # m between the nail head and its goal, as in gymnasium-robotics
-
-
-def quat2euler(quat: np.ndarray) -> np.ndarray:
-    """The hammer's orientation as gymnasium-robotics observes it (its ``rotations.quat2euler``).
-
-    Written out here because importing gymnasium_robotics prints a warning on every process.
-    """
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
-    m = mat.reshape(3, 3)
-    cy = np.hypot(m[2, 2], m[1, 2])
-    if cy > np.finfo(np.float64).eps * 4.0:
-        return np.array([-np.arctan2(m[1, 2], m[2, 2]), -np.arctan2(-m[0, 2], cy),
-                         -np.arctan2(m[0, 1], m[0, 0])])
-    return np.array([0.0, -np.arctan2(-m[0, 2], cy), -np.arctan2(-m[1, 0], m[1, 1])])
 
 
 class HammerTask(Task):
@@ -30,6 +19,7 @@ class HammerTask(Task):
     xml = "adroit_hammer.xml"
     arm_joints = ("ARRx", "ARRy")
     obs_dim = 46
+    kind = TaskKind.HAMMER
 
     def _bind(self, model: mujoco.MjModel) -> None:
         self.nail_adr = int(model.jnt_qposadr[self._jnt("nail_dir")])
@@ -42,6 +32,8 @@ class HammerTask(Task):
         self.goal_site = self._site("nail_goal")
         sensor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "S_nail")
         self.nail_sensor = int(model.sensor_adr[sensor])
+        self.ids = np.array([self.nail_adr, obj_dof, self.obj_body, self.target_site,
+                             self.tool_site, self.goal_site, self.nail_sensor, self.grasp_site])
 
     def randomize(self, model, rng):
         pos = model.body_pos[self.board_body].copy()
@@ -60,28 +52,62 @@ class HammerTask(Task):
         return data.site_xpos[self.target_site]   # the nail
 
     def observe(self, model, data, hand_q):
-        return np.concatenate([
-            hand_q, [data.qpos[self.nail_adr]],
-            np.clip(data.qvel[self.obj_dofs], -1.0, 1.0),
-            data.site_xpos[self.grasp_site],
-            data.xpos[self.obj_body],
-            quat2euler(data.xquat[self.obj_body]),
-            data.site_xpos[self.target_site],
-            [np.clip(data.sensordata[self.nail_sensor], -1.0, 1.0)],
-        ])
+        out = np.empty(self.obs_dim)
+        observe(self.ids, data.qpos, data.qvel, data.xpos, data.xquat, data.site_xpos,
+                data.sensordata, hand_q, out)
+        return out
 
     def evaluate(self, model, data):
-        nail = data.site_xpos[self.target_site]
-        goal = data.site_xpos[self.goal_site]
-        dist = float(np.linalg.norm(nail - goal))
-        success = dist < NAIL_TOLERANCE
-        hammer = data.xpos[self.obj_body]
-        head = data.site_xpos[self.tool_site]
-        palm = data.site_xpos[self.grasp_site]
-        dense = 0.1 * float(np.linalg.norm(palm - hammer))
-        dense -= float(np.linalg.norm(head - nail))
-        dense -= 10.0 * dist
-        dense -= 1e-2 * float(np.linalg.norm(data.qvel))
-        dense += 2.0 * (hammer[2] > 0.04 and head[2] > 0.04)
-        dense += 25.0 * (dist < 0.02) + 75.0 * (dist < 0.01)
+        success, dense = evaluate(self.ids, data.qvel, data.xpos, data.site_xpos)
         return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
+
+
+_EULER_EPS = float(np.finfo(np.float64).eps) * 4.0
+
+
+@compiled
+def _clip1(x):
+    return min(max(x, -1.0), 1.0)
+
+
+@compiled
+def observe(ids, qpos, qvel, xpos, xquat, site_xpos, sensordata, hand_q, out):
+    """gym's observation: hand qpos, nail, object velocity (clipped), palm, hammer position
+    and orientation (gymnasium-robotics' ``rotations.quat2euler``), nail head, nail force."""
+    obj_dof, obj, target = ids[1], ids[2], ids[3]
+    n = hand_q.shape[0]
+    out[:n] = hand_q
+    out[n] = qpos[ids[0]]
+    for i in range(6):
+        out[n + 1 + i] = _clip1(qvel[obj_dof + i])
+    mat = np.empty(9)
+    mujoco_c.mju_quat2Mat(mat.ctypes, xquat[obj].ctypes)
+    cy = math.hypot(mat[8], mat[5])
+    if cy > _EULER_EPS:
+        euler = (-math.atan2(mat[5], mat[8]), -math.atan2(-mat[2], cy), -math.atan2(mat[1], mat[0]))
+    else:
+        euler = (0.0, -math.atan2(-mat[2], cy), -math.atan2(-mat[3], mat[4]))
+    for i in range(3):
+        out[n + 7 + i] = site_xpos[ids[7], i]
+        out[n + 10 + i] = xpos[obj, i]
+        out[n + 13 + i] = euler[i]
+        out[n + 16 + i] = site_xpos[target, i]
+    out[n + 19] = _clip1(sensordata[ids[6]])
+
+
+@compiled
+def evaluate(ids, qvel, xpos, site_xpos):
+    """(success, dense reward) as gymnasium-robotics computes them."""
+    nail, goal = site_xpos[ids[3]], site_xpos[ids[5]]
+    hammer, head, palm = xpos[ids[2]], site_xpos[ids[4]], site_xpos[ids[7]]
+    dist = distance3(nail, goal)
+    v2 = 0.0
+    for i in range(qvel.shape[0]):
+        v2 += qvel[i] * qvel[i]
+    dense = 0.1 * distance3(palm, hammer)
+    dense -= distance3(head, nail)
+    dense -= 10.0 * dist
+    dense -= 1e-2 * math.sqrt(v2)
+    dense += 2.0 * (hammer[2] > 0.04 and head[2] > 0.04)
+    dense += 25.0 * (dist < 0.02) + 75.0 * (dist < 0.01)
+    return dist < NAIL_TOLERANCE, dense

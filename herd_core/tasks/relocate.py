@@ -5,7 +5,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from herd_core.tasks.base import StepResult, Task, sparse_reward
+from herd_core.control import compiled
+from herd_core.tasks.base import StepResult, Task, TaskKind, distance3, sparse_reward
 
 TARGET_TOLERANCE = 0.1  # m between ball and target, as in gymnasium-robotics
 
@@ -15,10 +16,12 @@ class RelocateTask(Task):
     xml = "adroit_relocate.xml"
     arm_joints = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz")
     obs_dim = 39
+    kind = TaskKind.RELOCATE
 
     def _bind(self, model: mujoco.MjModel) -> None:
         self.obj_body = self._body("Object")
         self.target_site = self._site("target")
+        self.ids = np.array([self.obj_body, self.grasp_site, self.target_site])
 
     def randomize(self, model, rng):
         obj = model.body_pos[self.obj_body].copy()
@@ -44,10 +47,9 @@ class RelocateTask(Task):
         return data.xpos[self.obj_body]
 
     def observe(self, model, data, hand_q):
-        obj = data.xpos[self.obj_body]
-        palm = data.site_xpos[self.grasp_site]
-        target = data.site_xpos[self.target_site]
-        return np.concatenate([hand_q, palm - obj, palm - target, obj - target])
+        out = np.empty(self.obs_dim)
+        observe(self.ids, data.xpos, data.site_xpos, hand_q, out)
+        return out
 
     def positions(self, data) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Object, palm, target positions and the object's distance to the target."""
@@ -56,10 +58,29 @@ class RelocateTask(Task):
         return obj, data.site_xpos[self.grasp_site], target, float(np.linalg.norm(obj - target))
 
     def evaluate(self, model, data):
-        obj, palm, target, dist = self.positions(data)
-        success = dist < TARGET_TOLERANCE
-        dense = 0.1 * float(np.linalg.norm(palm - obj))
-        if obj[2] > 0.04:
-            dense += 1.0 - 0.5 * float(np.linalg.norm(palm - target)) - 0.5 * dist
-        dense += 10.0 * (dist < 0.1) + 20.0 * (dist < 0.05)
+        success, dense = evaluate(self.ids, data.xpos, data.site_xpos)
         return StepResult(success=success, sparse=sparse_reward(success), dense=dense)
+
+
+@compiled
+def observe(ids, xpos, site_xpos, hand_q, out):
+    """gym's observation: hand qpos, palm - object, palm - target, object - target."""
+    obj, palm, target = ids[0], ids[1], ids[2]
+    n = hand_q.shape[0]
+    out[:n] = hand_q
+    for i in range(3):
+        out[n + i] = site_xpos[palm, i] - xpos[obj, i]
+        out[n + 3 + i] = site_xpos[palm, i] - site_xpos[target, i]
+        out[n + 6 + i] = xpos[obj, i] - site_xpos[target, i]
+
+
+@compiled
+def evaluate(ids, xpos, site_xpos):
+    """(success, dense reward) as gymnasium-robotics computes them."""
+    obj, palm, target = xpos[ids[0]], site_xpos[ids[1]], site_xpos[ids[2]]
+    dist = distance3(obj, target)
+    dense = 0.1 * distance3(palm, obj)
+    if obj[2] > 0.04:
+        dense += 1.0 - 0.5 * distance3(palm, target) - 0.5 * dist
+    dense += 10.0 * (dist < 0.1) + 20.0 * (dist < 0.05)
+    return dist < TARGET_TOLERANCE, dense

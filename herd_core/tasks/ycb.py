@@ -53,7 +53,7 @@ import mujoco
 import numpy as np
 
 from herd_core.kinematics import intrinsic_xyz_angles, quat_to_mat
-from herd_core.tasks.base import StepResult, sparse_reward
+from herd_core.tasks.base import StepResult, TaskKind, sparse_reward
 from herd_core.tasks.relocate import RelocateTask
 from herd_core.tasks.ycb_objects import YCB_OBJECTS, add_object_geoms, object_mesh, ycb_object
 
@@ -98,6 +98,8 @@ def grips(bodies: np.ndarray, normals: np.ndarray, min_bodies: int = HOLD_BODIES
 
 class YcbTask(RelocateTask):
     """Relocate's scene, observation and arm; the object, its start, target and success differ."""
+
+    kind = TaskKind.PYTHON   # its success reads the contacts: evaluated in Python
 
     def __init__(self, name: str) -> None:
         self.object_name, self.demo_path = parse_ycb_task(name)
