@@ -17,7 +17,9 @@ import numpy as np
 
 from herd_core.control import DEFAULT_IK_MAX_STEP
 from herd_core.env import HerdEnv, make_env
+from herd_core.policy import GaussianMLPPolicy
 from herd_core.tasks import HORIZON, SUCCESS_STEPS
+from herd_core.tasks.base import TaskKind, sparse_reward
 
 
 def wilson_interval(successes: int, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -118,9 +120,19 @@ def evaluate(policy, task: str, robot: str, alpha=None, *, episodes: int = 100, 
     seeds = seed + np.arange(episodes)
     hits = np.zeros(episodes, dtype=int)
     rets = np.zeros(episodes)
+    whole = isinstance(policy, GaussianMLPPolicy) and env.task.kind != TaskKind.PYTHON
     for i, s in enumerate(seeds):
         rng = None if deterministic else np.random.default_rng([seed, i])
-        hits[i], rets[i] = run_episode(env, policy, int(s), deterministic=deterministic, rng=rng)
+        if not whole:
+            hits[i], rets[i] = run_episode(env, policy, int(s), deterministic=deterministic, rng=rng)
+            continue
+        # run_episode's episode in one compiled call (the same bits: tests/test_step_kernel.py)
+        env.reset(seed=int(s))
+        noise = None if rng is None else rng.standard_normal((HORIZON, act_dim))
+        success = env.rollout(policy, noise, HORIZON)["success"]
+        hits[i] = int(success.sum())
+        for flag in success:   # summed in step order, as run_episode does
+            rets[i] += sparse_reward(bool(flag))
     succ = hits > SUCCESS_STEPS
     return EvalResult(success_rate=float(succ.mean()), successes=succ, success_steps=hits,
                       returns=rets, seeds=seeds)

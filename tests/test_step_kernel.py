@@ -84,3 +84,18 @@ def test_a_python_task_has_no_whole_episode():
     env = make_env("ycb:006_mustard_bottle", "sawyer")
     with pytest.raises(ValueError, match="no compiled episode"):
         env.rollout(GaussianMLPPolicy.random(39, 30, seed=0), None, 5)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_evaluate_runs_episodes_whole_with_the_step_by_step_results(deterministic):
+    from herd_core.evaluation import evaluate, run_episode
+
+    policy = GaussianMLPPolicy.random(39, 28, seed=2, init_log_std=-1.0)
+    alpha = np.full(herd_core.evolution_space("sawyer").dim, 0.3)
+    result = evaluate(policy, "door", "sawyer", alpha, episodes=3, seed=8,
+                      deterministic=deterministic)
+    env = make_env("door", "sawyer", alpha=alpha)
+    for i in range(3):
+        rng = None if deterministic else np.random.default_rng([8, i])
+        hits, ret = run_episode(env, policy, 8 + i, deterministic=deterministic, rng=rng)
+        assert (hits, ret) == (result.success_steps[i], result.returns[i])
