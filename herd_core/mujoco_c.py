@@ -7,9 +7,13 @@ is cached on disk and reloaded in other processes, where the library lies elsewh
 and data are passed by address (``MjModel._address``, ``MjData._address``), arrays as
 ``array.ctypes``.
 
-Errors: the bindings turn ``mju_error`` into a Python exception; a call from here cannot. The
-functions used here raise errors only for a corrupt model, which the bindings have already
-compiled and checked; warnings (instability) go to the usual handler.
+Errors: the bindings turn ``mju_error`` into a Python exception; a call from here cannot, and
+MuJoCo's default handler prints the error and ends the process (exit code 1; seen with a forced
+``mj_stackAlloc`` overflow). Of the functions here only ``mj_step`` can raise one on a valid
+model, when a step needs more stack than ``<size memory>`` gives; a sampler worker that ends
+so is reported by the sampler as a dead worker with MuJoCo's message on its stderr, and a
+transfer run resumes from its last complete iteration. Warnings (a full contact arena,
+instability) go to the usual warning handler and the step goes on.
 """
 
 from __future__ import annotations
