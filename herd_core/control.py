@@ -36,10 +36,10 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from herd_core import mujoco_c
+from herd_core.compiled import compiled
 
 # The robot arm controller's cap on one DLS step's joint-space norm (rad per env step). It keeps
 # a step in its linear regime and, since the servos are sent to qpos + dq, it also caps the
@@ -61,10 +61,6 @@ _SLIDES = {"ARTx": 0, "ARTy": 1, "ARTz": 2}
 _HINGES = {"ARRx": 0, "ARRy": 1, "ARRz": 2}
 # Which hinge sets coordinates() can invert: none, x-y, x-y-z (r = Rx(a) Ry(b) Rz(c)).
 _HINGE_MODES = {(): 0, (0, 1): 2, (0, 1, 2): 3}
-
-# Compiled once and cached on disk (__pycache__), so worker processes load it in milliseconds.
-compiled = numba.njit(cache=True)
-
 
 @compiled
 def arm_matrix(slide: np.ndarray, axis: np.ndarray, q: np.ndarray, out: np.ndarray) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from herd_core.control import compiled
+from herd_core.compiled import compiled
 
 _EPS = 1e-8
 FORMAT = "herd-gaussian-mlp-v1"

@@ -24,7 +24,8 @@ from typing import NamedTuple
 import numpy as np
 
 from herd_core import mujoco_c
-from herd_core.control import ControllerArrays, compiled, effective_arm_q, joint_targets
+from herd_core.compiled import compiled
+from herd_core.control import ControllerArrays, effective_arm_q, joint_targets
 from herd_core.policy import mean_row
 from herd_core.tasks import door, hammer, relocate
 from herd_core.tasks.base import TaskKind

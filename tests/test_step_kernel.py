@@ -99,3 +99,16 @@ def test_evaluate_runs_episodes_whole_with_the_step_by_step_results(deterministi
         rng = None if deterministic else np.random.default_rng([8, i])
         hits, ret = run_episode(env, policy, 8 + i, deterministic=deterministic, rng=rng)
         assert (hits, ret) == (result.success_steps[i], result.returns[i])
+
+
+def test_every_module_with_compiled_functions_keys_the_compile_cache():
+    """herd_core.compiled drops the whole cache when one of these sources changes (numba alone
+    would keep a caller's inlined copy of a changed callee)."""
+    from pathlib import Path
+
+    from herd_core.compiled import COMPILED_SOURCES
+
+    root = Path(herd_core.__file__).parent
+    found = {str(p.relative_to(root)) for p in root.rglob("*.py")
+             if "@compiled" in p.read_text() or "ExternalFunction(" in p.read_text()}
+    assert found | {"compiled.py"} == set(COMPILED_SOURCES)

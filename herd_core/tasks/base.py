@@ -26,7 +26,7 @@ from enum import IntEnum
 import mujoco
 import numpy as np
 
-from herd_core.control import compiled
+from herd_core.compiled import compiled
 
 HORIZON = 200
 SUCCESS_STEPS = 25

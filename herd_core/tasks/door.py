@@ -7,7 +7,7 @@ import math
 import mujoco
 import numpy as np
 
-from herd_core.control import compiled
+from herd_core.compiled import compiled
 from herd_core.tasks.base import StepResult, Task, TaskKind, sparse_reward
 
 OPEN_ANGLE = 1.35  # hinge angle (rad) counted as open, as in gymnasium-robotics

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from herd_core import mujoco_c
-from herd_core.control import compiled
+from herd_core.compiled import compiled
 from herd_core.tasks.base import StepResult, Task, TaskKind, distance3, sparse_reward
 
 NAIL_TOLERANCE = 0.01  # m between the nail head and its goal, as in gymnasium-robotics

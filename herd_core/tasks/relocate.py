@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from herd_core.control import compiled
+from herd_core.compiled import compiled
 from herd_core.tasks.base import StepResult, Task, TaskKind, distance3, sparse_reward
 
 TARGET_TOLERANCE = 0.1  # m between ball and target, as in gymnasium-robotics
