@@ -306,6 +306,9 @@ class HerdEnv(gym.Env):
         a = np.ascontiguousarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (self.task.act_dim,):
             raise ValueError(f"action must have {self.task.act_dim} entries, got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite; entry {int(np.argmin(np.isfinite(a)))} "
+                             f"is {a[np.argmin(np.isfinite(a))]}")
         if self.task.kind == TaskKind.PYTHON:
             step_kernel.act_and_simulate(self._ctx, a)
             result = self.task.evaluate(self.model, self.data)

@@ -112,3 +112,15 @@ def test_every_module_with_compiled_functions_keys_the_compile_cache():
     found = {str(p.relative_to(root)) for p in root.rglob("*.py")
              if "@compiled" in p.read_text() or "ExternalFunction(" in p.read_text()}
     assert found | {"compiled.py"} == set(COMPILED_SOURCES)
+
+
+def test_a_non_finite_action_is_refused_before_it_reaches_the_simulation():
+    env = make_env("door", "sawyer")
+    env.reset(seed=0)
+    qpos = env.data.qpos.copy()
+    for bad in (np.nan, np.inf):
+        u = np.zeros(28)
+        u[5] = bad
+        with pytest.raises(ValueError, match="entry 5"):
+            env.step(u)
+    assert np.array_equal(env.data.qpos, qpos)
