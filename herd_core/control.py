@@ -170,6 +170,16 @@ class ControllerArrays(NamedTuple):
     max_step: np.ndarray        # (1,) rad per env step, see DEFAULT_IK_MAX_STEP
     jac: np.ndarray             # (6, nv) scratch for mj_jacBody
 
+    @classmethod
+    def unused(cls) -> ControllerArrays:
+        """The arrays of a model with no robot arm. Its compiled step never calls the
+        controller, but numba types the step's context all the same."""
+        none = np.zeros(0, dtype=np.int64)
+        return cls(slide=np.zeros(0, dtype=np.bool_), axis=none, hinge_mode=0, home=np.eye(4),
+                   home_inv=np.eye(4), mount_inv=np.eye(4), flange=0, forearm=0, dofs=none,
+                   qadr=none, joints=none, damping2=0.0, max_step=np.zeros(1),
+                   jac=np.zeros((6, 0)))
+
 
 class EndEffectorController:
     """Differential-IK controller of the robot arm that realises the ADROIT arm command.

@@ -27,6 +27,7 @@ from herd_core.control import (
     DEFAULT_IK_MAX_STEP,
     GRASP_ACTUATORS,
     AdroitArmKinematics,
+    ControllerArrays,
     EndEffectorController,
     check_ik_max_step,
 )
@@ -111,9 +112,9 @@ class HerdEnv(gym.Env):
         self._arm_dadr = self._hand_dadr[self._arm_slice]
         self._arm_source_range = m.jnt_range[self._adroit_arm_jnt].copy()
         arm_bias = self._servo_bias[self._arm_slice]
-        self._arm_servo = arm_bias != 0
-        self._arm_gain = self._servo_gain[self._arm_slice].copy()
-        self._arm_bias = np.where(self._arm_servo, arm_bias, 1.0)   # divisor, 1 where no servo
+        arm_servo = arm_bias != 0
+        arm_gain = self._servo_gain[self._arm_slice].copy()
+        arm_bias = np.where(arm_servo, arm_bias, 1.0)   # divisor, 1 where no servo
         self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
         self.controller: EndEffectorController | None = None
         self._wrist_shift = np.zeros(3)
@@ -141,13 +142,8 @@ class HerdEnv(gym.Env):
                 arm_dofs=np.array([m.jnt_dofadr[j] for j in robot_jnt]),
                 arm_qpos=np.array([m.jnt_qposadr[j] for j in robot_jnt]),
                 arm_joint_ids=robot_jnt, max_step=self._ik_max_step)
-        # With no robot the compiled controller is never called; its arrays only need types.
         controller = self.controller.arrays if self.controller is not None else \
-            EndEffectorController(nv=m.nv, arm_kin=AdroitArmKinematics(()),
-                                  mount_home=(np.zeros(3), np.eye(3)),
-                                  mount_on_flange=(np.zeros(3), np.eye(3)), flange_body=0,
-                                  forearm_body=0, arm_dofs=np.zeros(0), arm_qpos=np.zeros(0),
-                                  arm_joint_ids=np.zeros(0)).arrays
+            ControllerArrays.unused()
         d = self.data
         self._ctx = StepContext(
             model=m._address, data=d._address, nstep=FRAME_SKIP, qpos=d.qpos, qvel=d.qvel,
@@ -155,8 +151,8 @@ class HerdEnv(gym.Env):
             site_xpos=d.site_xpos, sensordata=d.sensordata, jnt_range=m.jnt_range,
             ctrlrange=m.actuator_ctrlrange, hand_qadr=i64(self._hand_qadr),
             hand_act=i64(self._hand_act), act_mid=self._act_mid, act_rng=self._act_rng,
-            n_arm=n_arm, arm_dadr=i64(self._arm_dadr), arm_servo=self._arm_servo,
-            arm_gain=self._arm_gain, arm_bias=self._arm_bias,
+            n_arm=n_arm, arm_dadr=i64(self._arm_dadr), arm_servo=arm_servo,
+            arm_gain=arm_gain, arm_bias=arm_bias,
             arm_source_range=np.ascontiguousarray(self._arm_source_range),
             arm_joints=i64(self._adroit_arm_jnt), has_robot=asm is not None,
             controller=controller, robot_act=robot_act, servo_act=servo_act,
