@@ -111,10 +111,10 @@ class HerdEnv(gym.Env):
         # α = 0; a 1:1 reading of the command moved it 2.5 × less.
         self._arm_dadr = self._hand_dadr[self._arm_slice]
         self._arm_source_range = m.jnt_range[self._adroit_arm_jnt].copy()
-        arm_bias = self._servo_bias[self._arm_slice]
-        arm_servo = arm_bias != 0
+        servo_bias = self._servo_bias[self._arm_slice]
+        arm_servo = servo_bias != 0
         arm_gain = self._servo_gain[self._arm_slice].copy()
-        arm_bias = np.where(arm_servo, arm_bias, 1.0)   # divisor, 1 where no servo
+        arm_bias = np.where(arm_servo, servo_bias, 1.0)   # divisor, 1 where no servo
         self._grasp_idx = np.array([self.task.actuators.index(a) for a in GRASP_ACTUATORS])
         self.controller: EndEffectorController | None = None
         self._wrist_shift = np.zeros(3)
